@@ -15,13 +15,12 @@ from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from flax import struct
 from mujoco import mjx
 
 from mjx_solo import constants as C
 from mjx_solo import model as M
+from mjx_solo import pytree
 from mjx_solo import sensors as S
 from mjx_solo.validate import check_array
 
@@ -45,7 +44,7 @@ class EnvConfig:
     reset_height_noise: float = 0.01  # m, upward only (never starts in the floor)
 
 
-@struct.dataclass
+@pytree.dataclass
 class Push:
     """External wrench on the base CoM, world frame, active on [t_start, t_end)."""
 
@@ -58,7 +57,7 @@ class Push:
         return Push(jnp.zeros(6), jnp.array(jnp.inf), jnp.array(jnp.inf))
 
 
-@struct.dataclass
+@pytree.dataclass
 class EnvState:
     data: mjx.Data
     sensors: S.SensorState

@@ -16,6 +16,10 @@ Choices that are not in the URDF (documented here, measured in experiments/):
     solve; Solo's transmission friction is ~0.01-0.02 N·m and is left to noise).
   * timestep 1 ms, Euler integration, Newton solver, pyramidal cone, friction 1.0:
     solver iterations chosen by experiments/bench_sim.py (see README).
+  * contacts stiffer than MuJoCo's default: solref time constant 5 ms (default 20 ms;
+    MuJoCo asks for >= 2 timesteps) and impratio 10. With the defaults a robot held
+    by PD crept: each foot slid 2.6 cm outward and the base sank 9 mm in 5 s (soft
+    friction); with these, 0.6 cm and 2 mm, and no visible penetration.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ class ModelConfig:
     iterations: int = 4
     ls_iterations: int = 8
     friction: float = 1.0
+    contact_timeconst: float = 0.005  # s, solref[0] of every contact
+    impratio: float = 10.0
     armature: float = 3.6e-4
     damping: float = 0.005
     torque_limit: float = C.TORQUE_LIMIT
@@ -58,6 +64,9 @@ class ModelConfig:
             raise ValueError(f"solver must be 'newton' or 'cg', got {self.solver!r}")
         if self.iterations < 1 or self.ls_iterations < 1:
             raise ValueError("iterations and ls_iterations must be >= 1")
+        if not self.contact_timeconst >= 2 * self.timestep:
+            raise ValueError("contact_timeconst must be >= 2 timesteps "
+                             f"({2 * self.timestep}), got {self.contact_timeconst}")
         if not self.friction > 0:
             raise ValueError(f"friction must be positive, got {self.friction}")
         if not self.torque_limit > 0 or not self.foot_radius > 0:
@@ -102,7 +111,7 @@ def _urdf_for_mujoco(text: str, robots: Path, keep_visual: bool) -> str:
     return re.sub(r"(<robot[^>]*>)", r"\1" + ext, text, count=1)
 
 
-def _add_floor_and_scene(spec: mujoco.MjSpec, friction: float) -> None:
+def _add_floor_and_scene(spec: mujoco.MjSpec, friction: float, timeconst: float) -> None:
     spec.add_texture(
         name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
         builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
@@ -116,6 +125,7 @@ def _add_floor_and_scene(spec: mujoco.MjSpec, friction: float) -> None:
         material="grid", friction=[friction, 0.005, 0.0001],
     )
     floor.contype, floor.conaffinity = 1, 1
+    floor.solref = [timeconst, 1.0]
     spec.worldbody.add_light(pos=[0, 0, 3], dir=[0, 0, -1], castshadow=False)
     spec.visual.global_.offwidth, spec.visual.global_.offheight = 640, 480
 
@@ -125,6 +135,7 @@ def _add_collision_primitives(spec: mujoco.MjSpec, cfg: ModelConfig) -> None:
         g = body.add_geom(name=name, **kw)
         g.contype, g.conaffinity, g.group = 1, 0, 3
         g.friction = [cfg.friction, 0.005, 0.0001]
+        g.solref = [cfg.contact_timeconst, 1.0]
         return g
 
     base = spec.body(C.BASE_BODY)
@@ -205,7 +216,8 @@ def build_spec(cfg: ModelConfig = ModelConfig()) -> mujoco.MjSpec:
     opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON,
                   "cg": mujoco.mjtSolver.mjSOL_CG}[cfg.solver]
     opt.iterations, opt.ls_iterations = cfg.iterations, cfg.ls_iterations
-    _add_floor_and_scene(spec, cfg.friction)
+    opt.impratio = cfg.impratio
+    _add_floor_and_scene(spec, cfg.friction, cfg.contact_timeconst)
     _add_collision_primitives(spec, cfg)
     _add_actuators_and_sensors(spec, cfg)
     return spec

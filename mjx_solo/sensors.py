@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+
+from mjx_solo import pytree
 
 N_MEAS = 30
 MEAS_SLICES = {"acc": slice(0, 3), "gyro": slice(3, 6), "q": slice(6, 18),
@@ -67,7 +68,7 @@ def _per_channel(acc, gyro, q, v) -> jax.Array:
                             jnp.full(12, v)]).astype(jnp.float32)
 
 
-@struct.dataclass
+@pytree.dataclass
 class SensorState:
     """Per-episode sensor bias (30,) and the key for the white noise."""
 

@@ -1,0 +1,82 @@
+"""Results convention: experiments/results/<name>.json = {"meta": {...}, "rows": [...]}.
+
+Files are written atomically (temporary file + rename), so an interrupted run never
+leaves a half-written result.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def device_name() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return f"cpu ({os.cpu_count()} cores)"
+    return d.device_kind
+
+
+def meta() -> dict:
+    import jax
+    import mujoco
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, cwd=RESULTS.parent, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": commit or "unknown",
+        "host": platform.node(),
+        "device": device_name(),
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+    }
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
+                  merge_other_devices: bool = True, **extra_meta) -> Path:
+    """Write rows; rows of other devices already in the file are kept (CPU + GPU)."""
+    path = (out_dir or RESULTS) / f"{name}.json"
+    m = meta() | extra_meta
+    kept = []
+    if merge_other_devices and path.exists():
+        try:
+            old = json.loads(path.read_text())
+            kept = [r for r in old.get("rows", []) if r.get("device") != m["device"]]
+            runs = [x for x in old.get("meta", {}).get("runs", [])
+                    if x.get("device") != m["device"]]
+        except (json.JSONDecodeError, AttributeError):
+            kept, runs = [], []
+    else:
+        runs = []
+    m["runs"] = runs + [{k: m[k] for k in ("date", "git_commit", "device", "jax")}]
+    atomic_write_text(path, json.dumps({"meta": m, "rows": kept + rows}, indent=1) + "\n")
+    return path
