@@ -108,6 +108,7 @@ def solver_table(args, measure, dev, gpu):
         mujoco.mj_step(ref_model, d)
     z_ref = float(d.qpos[2])
     batch = args.solver_batch or (8192 if gpu else 64)
+    args.repeats = min(args.repeats, 3)
     rows = []
     print(f"\nsolver settings at batch {batch} (reference height {z_ref:.5f} m)")
     print(f"{'solver':>7} {'iter':>5} {'ls':>4} {'steps/s':>12} {'height err m':>13}")
@@ -115,8 +116,7 @@ def solver_table(args, measure, dev, gpu):
                            ("newton", 4, 8), ("cg", 4, 4), ("cg", 8, 8)]:
         env = SoloEnv(EnvConfig(model=ModelConfig(solver=solver, iterations=it,
                                                   ls_iterations=ls)))
-        sps, cs, _, nd = measure(env, batch)
-        _, _, out, _ = measure(env, 1, steps=1000)  # state after 1 s
+        sps, cs, out, nd = measure(env, batch, steps=1000)  # out: state after 1 s
         err = abs(float(np.asarray(out.data.qpos)[0, 2]) - z_ref)
         rows.append({"kind": "solver", "device": dev, "batch": batch, "solver": solver,
                      "iterations": it, "ls_iterations": ls, "steps_per_s": round(sps),

@@ -45,4 +45,6 @@ def sharded(fn: Callable, mesh: Mesh | None = None) -> Callable:
         return jax.jit(fn)
     mapped = jax.shard_map(fn, mesh=mesh, in_specs=P(AXIS), out_specs=P(AXIS),
                            check_vma=False)
-    return jax.jit(mapped)
+    # Fixed output sharding: otherwise zero-size leaves (e.g. mjx.Data.act) come back
+    # replicated, and feeding outputs back in (a carried state) would recompile.
+    return jax.jit(mapped, out_shardings=NamedSharding(mesh, P(AXIS)))

@@ -48,3 +48,19 @@ def test_sharded_equals_single_device(env):
     np.testing.assert_allclose(np.asarray(sharded), np.asarray(jfn(states)), atol=1e-3)
     with pytest.raises(ValueError, match="not divisible"):
         parallel.check_divisible(3, mesh)
+
+
+def test_sharded_state_carry_does_not_recompile(env):
+    traces = []
+
+    def step(s):
+        traces.append(1)
+        return env.step(s, jnp.zeros(12))
+
+    mesh = parallel.batch_mesh()
+    fn = parallel.sharded(jax.vmap(step), mesh)
+    s = parallel.shard_batch(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2)),
+                             mesh)
+    for _ in range(3):
+        s = fn(s)
+    assert len(traces) == 1
