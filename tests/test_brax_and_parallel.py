@@ -59,8 +59,8 @@ def test_sharded_state_carry_does_not_recompile(env):
 
     mesh = parallel.batch_mesh()
     fn = parallel.sharded(jax.vmap(step), mesh)
-    s = parallel.shard_batch(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2)),
-                             mesh)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    s = parallel.shard_batch(jax.jit(jax.vmap(env.reset))(keys), mesh)
     for _ in range(3):
         s = fn(s)
     assert len(traces) == 1
