@@ -80,3 +80,17 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
     m["runs"] = runs + [{k: m[k] for k in ("date", "git_commit", "device", "jax")}]
     atomic_write_text(path, json.dumps({"meta": m, "rows": kept + rows}, indent=1) + "\n")
     return path
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    """Rows as a Markdown table (numbers with thousands separators)."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 100 else f"{v:,.0f}"
+        if isinstance(v, int):
+            return f"{v:,}"
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
