@@ -1,0 +1,100 @@
+"""Gait library as data.
+
+A gait is periodic: foot i (order FL, FR, HL, HR) has phase
+    phi_i(t) = fmod(t + offset_i * T, T)
+and is in stance while phi_i <= stance * T. The phase variable given to the networks
+is fmod(t, T) / T in [0, 1).
+
+Starting values are the public BiConMP / follow-up values (see the shared parameter
+notes); pace (lateral pairs) is added with trot's timing. Deviations for MJX are
+recorded in each entry's `notes`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+KNOT_DT = 0.05  # s, spacing of the centroidal problem's knots
+
+
+@dataclass(frozen=True)
+class Gait:
+    name: str
+    period: float  # T [s]
+    stance: float  # fraction of T a foot is on the ground
+    offsets: tuple[float, float, float, float]  # per leg FL, FR, HL, HR, fraction of T
+    step_height: float  # m, swing apex above the ground
+    nominal_height: float  # m, base height
+    horizon: float  # planning horizon as a multiple of T
+    kp: float  # joint PD gains of eq. 3
+    kd: float
+    notes: str = ""
+
+    def validate(self) -> None:
+        if not self.period > 0:
+            raise ValueError(f"gait {self.name!r}: period must be > 0, got {self.period}")
+        if not 0 < self.stance <= 1:
+            raise ValueError(f"gait {self.name!r}: stance must be in (0, 1], got {self.stance}")
+        if len(self.offsets) != 4 or any(not 0 <= o < 1 for o in self.offsets):
+            raise ValueError(f"gait {self.name!r}: offsets must be 4 values in [0, 1)")
+        if not self.horizon > 0:
+            raise ValueError(f"gait {self.name!r}: horizon must be > 0, got {self.horizon}")
+        if self.step_height < 0 or not self.nominal_height > 0:
+            raise ValueError(f"gait {self.name!r}: step_height >= 0 and nominal_height > 0")
+        if self.kp < 0 or self.kd < 0:
+            raise ValueError(f"gait {self.name!r}: gains must be >= 0")
+
+    @property
+    def n_knots(self) -> int:
+        """Knots of the centroidal (dynamics) problem: round(horizon * T / 0.05)."""
+        return max(1, int(round(self.horizon * self.period / KNOT_DT)))
+
+    @property
+    def n_kinematic_knots(self) -> int:
+        return max(1, self.n_knots // 2)
+
+    def stance_flags(self, t) -> np.ndarray:
+        """(..., 4) 1.0 where the foot is in stance at time(s) t (numpy or jax)."""
+        xp = _xp(t)
+        t = xp.asarray(t)[..., None]
+        phi = xp.mod(t + xp.asarray(self.offsets) * self.period, self.period)
+        return (phi <= self.stance * self.period + 1e-9).astype(xp.float32)
+
+    def phase(self, t):
+        xp = _xp(t)
+        return xp.mod(xp.asarray(t), self.period) / self.period
+
+
+def _xp(x):
+    if type(x).__module__.startswith("jax"):
+        import jax.numpy as jnp
+
+        return jnp
+    return np
+
+
+GAITS: dict[str, Gait] = {
+    g.name: g
+    for g in [
+        Gait("trot", 0.5, 0.6, (0.0, 0.5, 0.5, 0.0), 0.05, 0.20, 1.0, 3.0, 0.05),
+        Gait("jump", 0.5, 0.4, (0.3, 0.3, 0.3, 0.3), 0.05, 0.25, 2.0, 2.5, 0.08),
+        Gait("bound", 0.3, 0.5, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 1.5, 3.0, 0.05),
+        Gait("air_bound", 0.3, 0.4, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 2.0, 3.0, 0.05),
+        Gait("gallop", 0.5, 0.35, (0.0, 0.8, 0.7, 0.5), 0.08, 0.26, 2.0, 3.5, 0.1),
+        Gait("walk", 0.6, 0.8, (0.6, 0.0, 0.2, 0.8), 0.05, 0.24, 0.5, 3.5, 0.15),
+        Gait("pace", 0.5, 0.6, (0.0, 0.5, 0.0, 0.5), 0.05, 0.22, 1.0, 3.0, 0.05,
+             notes="not in the public set: lateral pairs with trot's timing"),
+        Gait("stand", 0.5, 1.0, (0.0, 0.0, 0.0, 0.0), 0.0, 0.26, 2.0, 3.0, 0.1),
+    ]
+}
+
+
+def get_gait(name: str, **overrides) -> Gait:
+    """The named gait, optionally with fields overridden (validated)."""
+    if name not in GAITS:
+        raise ValueError(f"unknown gait {name!r}; known gaits: {', '.join(GAITS)}")
+    g = replace(GAITS[name], **overrides) if overrides else GAITS[name]
+    g.validate()
+    return g
