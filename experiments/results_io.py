@@ -37,7 +37,8 @@ def meta() -> dict:
         commit = ""
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "git_commit": commit or "unknown",
+        # A copy of the tree without .git (a remote GPU machine) can name its commit.
+        "git_commit": commit or os.environ.get("SENSORLOCO_GIT_COMMIT", "unknown"),
         "host": platform.node(),
         "device": device_name(),
         "n_devices": jax.device_count(),
