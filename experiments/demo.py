@@ -4,7 +4,8 @@ A batch of robots, each holding the nominal pose with a joint PD, gets a lateral
 of a different impulse (10 ms on the base) at t = 0.5 s; one jitted, vmapped rollout
 simulates all of them for 2.5 s at 1 kHz. Writes to experiments/output/demo/:
 push.png (base lateral position and velocity, height, per impulse), push.mp4 (or
-.gif) of one push where the machine can render, and experiments/results/demo_push.json.
+.gif) of one push where the machine can render, and experiments/results/demo_push.json
+with its figure beside it.
 """
 
 from __future__ import annotations
@@ -86,8 +87,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(args.out / "push.png", dpi=110)
-    print(f"[demo] wrote {args.out / 'push.png'}")
-    write_results("demo_push", rows)
+    json_path = write_results("demo_push", rows)
+    fig.savefig(json_path.with_suffix(".png"), dpi=80)  # the figure beside its result
+    print(f"[demo] wrote {args.out / 'push.png'} and {json_path.with_suffix('.png')}")
 
     if render.can_render():
         i = int(np.argmin(np.abs(impulses - args.video_impulse)))
