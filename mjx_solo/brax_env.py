@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from mjx_solo.env import EnvConfig, SoloEnv, pd_torque, quat_to_mat
+from mjx_solo.env import EnvConfig, SoloEnv, pd_torque
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ class SoloBraxEnv(Env):
                                  length=self.cfg.substeps)
         v = self.solo.base_velocity_local(s)
         err = jnp.sum((v[0:2] - self._command[0:2]) ** 2) + (v[5] - self._command[2]) ** 2
-        up = quat_to_mat(s.data.qpos[3:7])[2, 2]
+        up = self.solo.upright(s)
         reward = jnp.exp(-err / 0.1) + 0.5 * up - self.cfg.torque_weight * tau_sq.mean()
         done = self.solo.failure(s).astype(jnp.float32)
         obs, s = self._obs(s)

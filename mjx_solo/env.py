@@ -96,6 +96,7 @@ class SoloEnv:
         self.dt = float(self.mj_model.opt.timestep)
         self.mass = M.total_mass(self.mj_model)
         self.torque_limit = config.model.torque_limit
+        self._foot_bodies = jnp.array(self.ids.foot_bodies)
         self._foot_geoms = jnp.array(self.ids.foot_geoms)
         self._body_geoms = jnp.array(self.ids.body_contact_geoms)
         self._data0 = mjx.make_data(self.mj_model)
@@ -154,7 +155,7 @@ class SoloEnv:
 
     def foot_positions(self, state: EnvState) -> jax.Array:
         """(4, 3) world positions of the foot frames (sphere centres)."""
-        return state.data.xpos[jnp.array(self.ids.foot_bodies)]
+        return state.data.xpos[self._foot_bodies]
 
     def base_velocity_local(self, state: EnvState) -> jax.Array:
         """(6,) base linear and angular velocity in the base frame."""
@@ -196,12 +197,16 @@ class SoloEnv:
         """() bool: a non-foot primitive (base box, upper-leg capsule) touches the floor."""
         return self._contact_active(state, self._body_geoms).any()
 
+    def upright(self, state: EnvState) -> jax.Array:
+        """() cosine of the angle between the base z axis and world z."""
+        return quat_to_mat(state.data.qpos[3:7])[2, 2]
+
     def failure(self, state: EnvState) -> jax.Array:
         """() bool: fallen (height, tilt, body contact) or non-finite state."""
         f = self.config.failure
         d = state.data
         z = d.qpos[2]
-        up = quat_to_mat(d.qpos[3:7])[2, 2]
+        up = self.upright(state)
         bad = (z < f.min_height) | (z > f.max_height)
         bad |= up < np.cos(np.deg2rad(f.max_tilt_deg))
         if f.body_contact:
