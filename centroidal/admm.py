@@ -1,0 +1,245 @@
+"""ADMM for the centroidal OCP (eq. 1), exploiting its biconvex structure.
+
+Notation as in ocp.py. The dynamics D(x, f) = x_{k+1} - step(x_k, f_k) = 0 are
+relaxed with the scaled dual P (N, 9), the CoM box with a copy z of the CoM (N+1, 3)
+and its dual U:
+
+    L = J(x, f) + rho/2 ||D(x, f) + P||^2 + rho/2 ||c - z + U||^2,  z in the box.
+
+Each iteration:
+  X-step  forces fixed, D is affine in x: an equality-free LQ problem whose "controls"
+          are the dynamics defects, solved exactly by a Riccati sweep (9 x 9 blocks).
+  F-step  states fixed, D is affine in f and decouples per interval: a strongly convex
+          12-variable QP per knot over the friction cones, solved by accelerated
+          projected gradient (constant-momentum FISTA) with the exact cone projection;
+          swing forces are zero by construction.
+  Z-step  z = clip(c + U) onto the box (exact).
+  duals   P += D(x, f), U += c - z.
+Stop when ||D|| (with the box gap) < tol_primal and the dual residual
+rho ||M(f) - M(f_prev)|| < tol_dual ||rho P|| (relative to the multipliers), or
+after max_iters; under vmap each problem keeps its own count (convergence mask).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from centroidal import dynamics
+from centroidal.ocp import (
+    CentroidalConfig,
+    CentroidalProblem,
+    box_bounds,
+    gravity_forces,
+    objective,
+    state_weights,
+)
+from mjx_solo import pytree
+
+_E_C = jnp.array([1.0, 1, 1, 0, 0, 0, 0, 0, 0])  # selects the CoM position
+
+
+@pytree.dataclass
+class Solution:
+    x: jnp.ndarray  # (N+1, 9) [c, cd, h]
+    f: jnp.ndarray  # (N, 4, 3) forces / mass, zero in swing, inside the cones
+    P: jnp.ndarray  # (N, 9) scaled dynamics duals
+    z: jnp.ndarray  # (N+1, 3) box copy of the CoM
+    U: jnp.ndarray  # (N+1, 3) its scaled dual
+    t: jnp.ndarray  # (N+1,) knot times (for shifting a warm start)
+    iters: jnp.ndarray  # () outer iterations used
+    primal: jnp.ndarray  # () ||dynamics violation|| incl. the box gap
+    dual: jnp.ndarray  # () dual residual
+    converged: jnp.ndarray  # () bool
+    cost: jnp.ndarray  # () objective (1a)
+
+
+def _rho_rows(cfg: CentroidalConfig):
+    """(9,) penalty per dynamics row: rho times rho_scale of (c, cd, h)."""
+    return cfg.rho * jnp.repeat(jnp.asarray(cfg.rho_scale), 3)
+
+
+def _skew(v):
+    z = jnp.zeros_like(v[..., 0])
+    return jnp.stack([jnp.stack([z, -v[..., 2], v[..., 1]], -1),
+                      jnp.stack([v[..., 2], z, -v[..., 0]], -1),
+                      jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _linear_dynamics(problem: CentroidalProblem, f):
+    """A (N, 9, 9), b (N, 9) with step(x_k, f_k) = A_k x_k + b_k for fixed forces."""
+    fs = f * problem.contact[:-1, :, None]
+    F = fs.sum(1)
+    tau = jnp.cross(problem.feet[:-1], fs).sum(1)
+    dt = problem.dt[:, None, None]
+    n = dt.shape[0]
+    eye3 = jnp.broadcast_to(jnp.eye(3), (n, 3, 3))
+    zero = jnp.zeros((n, 3, 3))
+    A = jnp.eye(9) + jnp.concatenate([
+        jnp.concatenate([zero, dt * eye3, zero], -1),
+        jnp.concatenate([zero, zero, zero], -1),
+        jnp.concatenate([dt * _skew(F), zero, zero], -1)], -2)
+    b = jnp.concatenate([jnp.zeros_like(F), (F + dynamics.GRAVITY) * problem.dt[:, None],
+                         tau * problem.dt[:, None]], -1)
+    return A, b
+
+
+def x_step(problem, cfg: CentroidalConfig, f, P, z, U):
+    """Exact minimiser over x of L for fixed f, z (Riccati sweep); x_0 = problem.x0."""
+    rv = _rho_rows(cfg)
+    A, b = _linear_dynamics(problem, f)
+    d = b - P
+    q = state_weights(cfg, problem.dt.shape[0])
+    h_diag = 2.0 * q + rv[0] * _E_C  # (N+1, 9) stage Hessians (row 0 unused)
+    g = 2.0 * q * problem.x_ref + rv[0] * jnp.pad(z - U, ((0, 0), (0, 6)))
+
+    def back(carry, k_in):
+        S, s = carry
+        A_k, d_k, h_k, g_k = k_in
+        G = jnp.linalg.inv(jnp.diag(rv) + S)
+        G = 0.5 * (G + G.T)
+        Mr = rv[:, None] * (G @ S)  # R G S, symmetric
+        Mr = 0.5 * (Mr + Mr.T)
+        S_new = jnp.diag(h_k) + A_k.T @ Mr @ A_k
+        s_new = g_k - A_k.T @ (Mr @ d_k - rv * (G @ s))
+        return (S_new, s_new), (G, s)
+
+    init = (jnp.diag(h_diag[-1]), g[-1])
+    _, (G, s_next) = jax.lax.scan(back, init, (A, d, h_diag[:-1], g[:-1]),
+                                  reverse=True, unroll=True)
+
+    def fwd(x_k, k_in):
+        G_k, s_k, A_k, d_k = k_in
+        x1 = G_k @ (rv * (A_k @ x_k + d_k) + s_k)
+        return x1, x1
+
+    _, xs = jax.lax.scan(fwd, problem.x0, (G, s_next, A, d), unroll=True)
+    return jnp.concatenate([problem.x0[None], xs], 0)
+
+
+def _force_map(problem, x):
+    """r (N, 4, 3) foot positions relative to the CoM, M f and M^T u operators."""
+    r = problem.feet[:-1] - x[:-1, None, :3]
+    n = problem.contact[:-1, :, None]
+    dt = problem.dt[:, None]
+
+    def M(f):  # (N, 4, 3) -> (N, 6)
+        fs = f * n
+        return dt * jnp.concatenate([fs.sum(1), jnp.cross(r, fs).sum(1)], -1)
+
+    def Mt(u):  # (N, 6) -> (N, 4, 3)
+        return dt[:, None] * n * (u[:, None, :3] + jnp.cross(u[:, None, 3:], r))
+
+    return r, M, Mt
+
+
+def f_step(problem, cfg: CentroidalConfig, x, f, P):
+    """Approximate minimiser over the cones of L for fixed x: cfg.inner_iters steps of
+    accelerated projected gradient, warm-started at f."""
+    rv = _rho_rows(cfg)[3:]
+    rho_v, rho_h = rv[0], rv[3]
+    w = jnp.asarray(cfg.weights.force)
+    n = problem.contact[:-1]
+    r, M, Mt = _force_map(problem, x)
+    a = jnp.concatenate([x[1:, 3:6] - x[:-1, 3:6] - dynamics.GRAVITY * problem.dt[:, None],
+                         x[1:, 6:9] - x[:-1, 6:9]], -1)
+    y_target = a + P[:, 3:9]
+    # Lipschitz bound: ||R^1/2 M||^2 <= dt^2 (max(rho_v sum n, rho_h sum n |r|^2)
+    #                                          + sqrt(rho_v rho_h) |sum n r|).
+    ns = n.sum(-1)
+    r2 = (n * (r**2).sum(-1)).sum(-1)
+    rs = jnp.linalg.norm((n[..., None] * r).sum(1), axis=-1)
+    L = 2.0 * w.max() + problem.dt**2 * (jnp.maximum(rho_v * ns, rho_h * r2)
+                                          + jnp.sqrt(rho_v * rho_h) * rs)  # (N,)
+    mu_sc = 2.0 * w.min()
+    kappa = jnp.sqrt(L / mu_sc)
+    beta = ((kappa - 1.0) / (kappa + 1.0))[:, None, None]
+    step = (1.0 / L)[:, None, None]
+    mask = n[..., None]
+
+    f_ref = gravity_forces(n)
+
+    def grad(v):
+        return 2.0 * w * (v - f_ref) - Mt(rv * (y_target - M(v)))
+
+    def body(carry, _):
+        f_prev, y = carry
+        f_new = dynamics.project_cone(y - step * grad(y), cfg.mu) * mask
+        return (f_new, f_new + beta * (f_new - f_prev)), None
+
+    (f_out, _), _ = jax.lax.scan(body, (f * mask, f * mask), None, length=cfg.inner_iters)
+    return f_out, M
+
+
+def _admm_iteration(problem, cfg, lo, hi, s: Solution) -> Solution:
+    x = x_step(problem, cfg, s.f, s.P, s.z, s.U)
+    f, M = f_step(problem, cfg, x, s.f, s.P)
+    c = x[:, :3]
+    z = jnp.clip(c + s.U, lo, hi).at[0].set(c[0])
+    r = dynamics.residual(x, f, problem.contact, problem.feet, problem.dt)
+    gap = c - z
+    primal = jnp.sqrt(jnp.sum(r**2) + jnp.sum(gap**2))
+    rv = _rho_rows(cfg)
+    dual = jnp.sqrt(jnp.sum((rv[3:] * (M(f) - M(s.f))) ** 2) + jnp.sum((rv[0] * (z - s.z)) ** 2))
+    P = s.P + r
+    scale = jnp.maximum(jnp.sqrt(jnp.sum((rv * P) ** 2)), 1.0)
+    return s.replace(x=x, f=f, P=P, z=z, U=s.U + gap, iters=s.iters + 1,
+                     primal=primal, dual=dual,
+                     converged=(primal < cfg.tol_primal) & (dual < cfg.tol_dual * scale))
+
+
+def cold_start(problem: CentroidalProblem) -> Solution:
+    """Initial guess: the reference trajectory from x0 and gravity shared by the stance feet."""
+    n = problem.dt.shape[0]
+    x = problem.x_ref.at[0].set(problem.x0)
+    f = gravity_forces(problem.contact[:-1])
+    return _fresh(problem, x, f, jnp.zeros((n, 9)), jnp.zeros((n + 1, 3)))
+
+
+def _fresh(problem, x, f, P, U) -> Solution:
+    z = x[:, :3]
+    inf = jnp.array(jnp.inf, x.dtype)
+    return Solution(x=x, f=f, P=P, z=z, U=U, t=problem.t, iters=jnp.array(0, jnp.int32),
+                    primal=inf, dual=inf, converged=jnp.array(False), cost=inf)
+
+
+def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
+    """The previous solution shifted to the new problem's knot times (states and box
+    duals interpolated, forces and dynamics duals held per interval, the last value
+    repeated past the old horizon), x_0 replaced by the measurement, forces of feet
+    that were not in contact before set to their share of gravity."""
+    t_new, t_old = problem.t, previous.t
+    interp = jax.vmap(lambda col: jnp.interp(t_new, t_old, col), in_axes=1, out_axes=1)
+    x = interp(previous.x).at[0].set(problem.x0)
+    U = interp(previous.U)
+    idx = jnp.clip(jnp.searchsorted(t_old[:-1], t_new[:-1] + 1e-6, side="right") - 1,
+                   0, t_old.shape[0] - 2)
+    f_old, P = previous.f[idx], previous.P[idx]
+    had = (jnp.abs(f_old).sum(-1, keepdims=True) > 0)
+    f = jnp.where(had, f_old, gravity_forces(problem.contact[:-1])) * problem.contact[:-1, :, None]
+    # Past the old horizon, extend by the dynamics rather than holding the last state.
+    beyond = t_new[1:] > t_old[-1] + 1e-6
+
+    def extend(x_k, k_in):
+        x_interp, f_k, n_k, p_k, dt_k, out = k_in
+        x1 = jnp.where(out, dynamics.step(x_k, f_k, n_k, p_k, dt_k), x_interp)
+        return x1, x1
+
+    _, xs = jax.lax.scan(extend, x[0], (x[1:], f, problem.contact[:-1], problem.feet[:-1],
+                                        problem.dt, beyond))
+    x = jnp.concatenate([x[:1], xs], 0)
+    return _fresh(problem, x, f, P, U)
+
+
+def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
+          init: Solution | None = None) -> Solution:
+    """ADMM solution of one problem (vmap for a batch). init: a warm start
+    (warm_start(problem, previous)) or None for the cold start."""
+    s = cold_start(problem) if init is None else init
+    lo, hi = box_bounds(problem, cfg)
+
+    def cond(s):
+        return (s.iters < cfg.max_iters) & ~s.converged
+
+    s = jax.lax.while_loop(cond, lambda s: _admm_iteration(problem, cfg, lo, hi, s), s)
+    return s.replace(cost=objective(problem, cfg, s.x, s.f))

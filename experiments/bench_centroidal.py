@@ -1,0 +1,130 @@
+"""Centroidal ADMM: single-solve latency and batched solves per second.
+
+    python -m experiments.bench_centroidal                      # CPU: batches 1..256
+    python -m experiments.bench_centroidal --batches 1 4096 16384 --gaits trot
+
+For each gait, the robot first follows its own plans for 0.6 s (steady replanning);
+then a batch of replans is solved in one call, each robot with its own measured
+state (the steady state plus Gaussian noise: 5 mm CoM, 0.05 m/s velocity, 0.005
+m^2/s angular momentum / mass), warm-started from the steady previous solution
+(--cold: from the reference). Single-solve latency is the median over repeated
+batch-1 calls. Writes experiments/results/bench_centroidal.json with rows
+{device, gait, batch, warm, solves_per_s, latency_ms, iters_mean, iters_max,
+compile_s} and a plot beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # quiet XLA cache-loader logs
+
+
+def parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--gaits", nargs="*", default=["trot", "jump", "bound"])
+    p.add_argument("--batches", type=int, nargs="*", default=None)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--cold", action="store_true", help="also time cold starts")
+    p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--no-write", action="store_true")
+    return p.parse_args()
+
+
+def main() -> None:
+    args = parse()
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import admm, ocp, scenarios
+    from centroidal.gaits import get_gait
+    from experiments.results_io import device_name, write_results
+    from mjx_solo import parallel
+
+    gpu = jax.default_backend() != "cpu"
+    batches = args.batches or ([1, 64, 1024, 4096, 8192, 16384] if gpu else [1, 16, 64, 256])
+    dev, n_dev = device_name(), jax.local_device_count()
+    command = {"trot": 0.5, "bound": 0.3, "jump": 0.3}
+    print(f"device: {dev} x{n_dev}, jax {jax.__version__}")
+    print(f"{'gait':>6} {'start':>5} {'batch':>6} {'solves/s':>10} {'latency ms':>10} "
+          f"{'iters':>6} {'max':>4} {'compile s':>9}")
+    rows = []
+    for name in args.gaits:
+        gait, cfg = get_gait(name), ocp.default_config(name)
+        step = jax.jit(lambda p, prev: admm.solve(p, cfg, None if prev is None
+                                                  else admm.warm_start(p, prev)))
+        probs, sols = scenarios.follow_plans(gait, cfg, [command.get(name, 0.3), 0.0, 0.0],
+                                             13, step)
+        p_ss, prev_ss = probs[-1], sols[-2]
+        for warm in [True] + ([False] if args.cold else []):
+            def one(p, prev):
+                return admm.solve(p, cfg, admm.warm_start(p, prev) if warm else None)
+
+            for b in batches:
+                n_use = n_dev if b % n_dev == 0 else 1
+                mesh = parallel.batch_mesh(jax.local_devices()[:n_use])
+                noise = np.random.default_rng(b).normal(size=(b, 9)) * np.repeat(
+                    [0.005, 0.05, 0.005], 3)
+                batch_p = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), p_ss)
+                batch_p = batch_p.replace(x0=batch_p.x0 + jnp.asarray(noise, batch_p.x0.dtype))
+                batch_prev = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), prev_ss)
+                inputs = parallel.shard_batch((batch_p, batch_prev), mesh)
+                fn = parallel.sharded(lambda pp: jax.vmap(one)(*pp), mesh)
+                t0 = time.perf_counter()
+                out = jax.block_until_ready(fn(inputs))
+                compile_s = time.perf_counter() - t0
+                times = []
+                for _ in range(args.repeats if b > 1 else max(args.repeats, 30)):
+                    t0 = time.perf_counter()
+                    out = jax.block_until_ready(fn(inputs))
+                    times.append(time.perf_counter() - t0)
+                t = float(np.median(times))
+                it = np.asarray(out.iters)
+                row = {"device": dev, "gait": name, "batch": b, "warm": warm,
+                       "solves_per_s": round(b / t, 1), "latency_ms": round(1e3 * t, 3),
+                       "iters_mean": round(float(it.mean()), 2), "iters_max": int(it.max()),
+                       "converged": round(float(np.asarray(out.converged).mean()), 4),
+                       "compile_s": round(compile_s, 2), "n_devices": n_use}
+                rows.append(row)
+                print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
+                      f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}",
+                      flush=True)
+    if not args.no_write:
+        path = write_results("bench_centroidal", rows)
+        print("wrote", path)
+        plot(path)
+
+
+def plot(path) -> None:
+    import json
+
+    try:
+        import matplotlib
+    except ImportError:
+        print("matplotlib missing: no plot")
+        return
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = json.loads(path.read_text())["rows"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key in sorted({(r["device"], r["gait"], r["warm"]) for r in rows}):
+        rs = sorted((r for r in rows if (r["device"], r["gait"], r["warm"]) == key),
+                    key=lambda r: r["batch"])
+        ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], "o-",
+                label=f"{key[1]} ({'warm' if key[2] else 'cold'}), {key[0]}")
+    ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
+           title="Centroidal ADMM throughput")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path.with_suffix(".png"), dpi=120)
+
+
+if __name__ == "__main__":
+    main()
