@@ -18,6 +18,8 @@ Each iteration:
 Stop when ||D|| (with the box gap) < tol_primal and the dual residual
 rho ||M(f) - M(f_prev)|| < tol_dual ||rho P|| (relative to the multipliers), or
 after max_iters; under vmap each problem keeps its own count (convergence mask).
+Residual balancing (Boyd et al. 2011, 3.4.1) adapts rho by factors of 2; the factor
+is carried into warm starts.
 """
 
 from __future__ import annotations
@@ -52,11 +54,13 @@ class Solution:
     dual: jnp.ndarray  # () dual residual
     converged: jnp.ndarray  # () bool
     cost: jnp.ndarray  # () objective (1a)
+    rho_factor: jnp.ndarray  # () adaptive penalty factor (carried by warm starts)
 
 
-def _rho_rows(cfg: CentroidalConfig):
-    """(9,) penalty per dynamics row: rho times rho_scale of (c, cd, h)."""
-    return cfg.rho * jnp.repeat(jnp.asarray(cfg.rho_scale), 3)
+def _rho_rows(cfg: CentroidalConfig, factor=1.0):
+    """(9,) penalty per dynamics row: rho times rho_scale of (c, cd, h) times the
+    adaptive factor."""
+    return cfg.rho * factor * jnp.repeat(jnp.asarray(cfg.rho_scale), 3)
 
 
 def _skew(v):
@@ -84,9 +88,8 @@ def _linear_dynamics(problem: CentroidalProblem, f):
     return A, b
 
 
-def x_step(problem, cfg: CentroidalConfig, f, P, z, U):
+def x_step(problem, cfg: CentroidalConfig, rv, f, P, z, U):
     """Exact minimiser over x of L for fixed f, z (Riccati sweep); x_0 = problem.x0."""
-    rv = _rho_rows(cfg)
     A, b = _linear_dynamics(problem, f)
     d = b - P
     q = state_weights(cfg, problem.dt.shape[0])
@@ -133,10 +136,10 @@ def _force_map(problem, x):
     return r, M, Mt
 
 
-def f_step(problem, cfg: CentroidalConfig, x, f, P):
+def f_step(problem, cfg: CentroidalConfig, rv, x, f, P):
     """Approximate minimiser over the cones of L for fixed x: cfg.inner_iters steps of
     accelerated projected gradient, warm-started at f."""
-    rv = _rho_rows(cfg)[3:]
+    rv = rv[3:]
     rho_v, rho_h = rv[0], rv[3]
     w = jnp.asarray(cfg.weights.force)
     n = problem.contact[:-1]
@@ -172,20 +175,28 @@ def f_step(problem, cfg: CentroidalConfig, x, f, P):
 
 
 def _admm_iteration(problem, cfg, lo, hi, s: Solution) -> Solution:
-    x = x_step(problem, cfg, s.f, s.P, s.z, s.U)
-    f, M = f_step(problem, cfg, x, s.f, s.P)
+    rv = _rho_rows(cfg, s.rho_factor)
+    x = x_step(problem, cfg, rv, s.f, s.P, s.z, s.U)
+    f, M = f_step(problem, cfg, rv, x, s.f, s.P)
     c = x[:, :3]
     z = jnp.clip(c + s.U, lo, hi).at[0].set(c[0])
     r = dynamics.residual(x, f, problem.contact, problem.feet, problem.dt)
     gap = c - z
+    P, U = s.P + r, s.U + gap
     primal = jnp.sqrt(jnp.sum(r**2) + jnp.sum(gap**2))
-    rv = _rho_rows(cfg)
     dual = jnp.sqrt(jnp.sum((rv[3:] * (M(f) - M(s.f))) ** 2) + jnp.sum((rv[0] * (z - s.z)) ** 2))
-    P = s.P + r
     scale = jnp.maximum(jnp.sqrt(jnp.sum((rv * P) ** 2)), 1.0)
-    return s.replace(x=x, f=f, P=P, z=z, U=s.U + gap, iters=s.iters + 1,
-                     primal=primal, dual=dual,
-                     converged=(primal < cfg.tol_primal) & (dual < cfg.tol_dual * scale))
+    rel_p, rel_d = primal / cfg.tol_primal, dual / (cfg.tol_dual * scale)
+    converged = (rel_p < 1.0) & (rel_d < 1.0)
+    # Residual balancing: raise rho when the primal residual lags, lower it when the
+    # dual one does (the scaled duals P, U rescale so the multipliers stay the same).
+    k = jnp.where(rel_p > cfg.balance * rel_d, 2.0,
+                  jnp.where(rel_d > cfg.balance * rel_p, 0.5, 1.0))
+    k = jnp.where(converged | (cfg.balance <= 0), 1.0, k)
+    factor = jnp.clip(s.rho_factor * k, 1e-3, 1e3)
+    k = factor / s.rho_factor
+    return s.replace(x=x, f=f, P=P / k, z=z, U=U / k, iters=s.iters + 1, primal=primal,
+                     dual=dual, converged=converged, rho_factor=factor)
 
 
 def cold_start(problem: CentroidalProblem) -> Solution:
@@ -196,11 +207,12 @@ def cold_start(problem: CentroidalProblem) -> Solution:
     return _fresh(problem, x, f, jnp.zeros((n, 9)), jnp.zeros((n + 1, 3)))
 
 
-def _fresh(problem, x, f, P, U) -> Solution:
+def _fresh(problem, x, f, P, U, rho_factor=1.0) -> Solution:
     z = x[:, :3]
     inf = jnp.array(jnp.inf, x.dtype)
     return Solution(x=x, f=f, P=P, z=z, U=U, t=problem.t, iters=jnp.array(0, jnp.int32),
-                    primal=inf, dual=inf, converged=jnp.array(False), cost=inf)
+                    primal=inf, dual=inf, converged=jnp.array(False), cost=inf,
+                    rho_factor=jnp.asarray(rho_factor, x.dtype))
 
 
 def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
@@ -228,7 +240,7 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     _, xs = jax.lax.scan(extend, x[0], (x[1:], f, problem.contact[:-1], problem.feet[:-1],
                                         problem.dt, beyond))
     x = jnp.concatenate([x[:1], xs], 0)
-    return _fresh(problem, x, f, P, U)
+    return _fresh(problem, x, f, P, U, previous.rho_factor)
 
 
 def solve(problem: CentroidalProblem, cfg: CentroidalConfig,

@@ -82,6 +82,8 @@ class CentroidalConfig:
     inner_iters: int = 5  # accelerated projected-gradient steps per force update
     tol_primal: float = 1e-3  # stop: ||dynamics violation|| < tol_primal (reference rule)
     tol_dual: float = 1e-2  # and dual residual < tol_dual * ||multipliers rho P||
+    balance: float = 10.0  # residual balancing: rho x2 / x0.5 when one relative residual
+    #                        exceeds the other this many times (0 disables it)
 
     def validate(self) -> None:
         if not (np.isfinite(self.mu) and self.mu > 0):
