@@ -18,8 +18,9 @@ Each iteration:
 Stop when ||D|| (with the box gap) < tol_primal and the dual residual
 rho ||M(f) - M(f_prev)|| < tol_dual ||rho P|| (relative to the multipliers), or
 after max_iters; under vmap each problem keeps its own count (convergence mask).
-Residual balancing (Boyd et al. 2011, 3.4.1) adapts rho by factors of 2; the factor
-is carried into warm starts.
+Residual balancing (Boyd et al. 2011, 3.4.1) adapts rho by factors of 2; a warm start
+restarts at factor 1 with the multipliers rho P kept (carrying the factor over made
+replans from perturbed states slower: 47 against 30 iterations on trot).
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ class Solution:
     dual: jnp.ndarray  # () dual residual
     converged: jnp.ndarray  # () bool
     cost: jnp.ndarray  # () objective (1a)
-    rho_factor: jnp.ndarray  # () adaptive penalty factor (carried by warm starts)
+    rho_factor: jnp.ndarray  # () adaptive penalty factor
 
 
 def _rho_rows(cfg: CentroidalConfig, factor=1.0):
@@ -240,7 +241,7 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     _, xs = jax.lax.scan(extend, x[0], (x[1:], f, problem.contact[:-1], problem.feet[:-1],
                                         problem.dt, beyond))
     x = jnp.concatenate([x[:1], xs], 0)
-    return _fresh(problem, x, f, P, U, previous.rho_factor)
+    return _fresh(problem, x, f, P * previous.rho_factor, U * previous.rho_factor)
 
 
 def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
