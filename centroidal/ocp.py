@@ -112,10 +112,18 @@ _WEIGHTS = {
 }
 
 
+# Jump: from perturbed in-flight states the common (3, 0.2, 2) left 16% of problems
+# unconverged after 300 iterations; (1, 0.5, 1) converges all in 52 on average (max 95).
+_RHO_SCALE = {"jump": (1.0, 0.5, 1.0)}
+
+
 def default_config(gait: str, **overrides) -> CentroidalConfig:
     """The gait's centroidal configuration, with fields overridden (validated)."""
     get_gait(gait)  # clear error for an unknown gait
-    cfg = replace(CentroidalConfig(weights=_WEIGHTS[gait]), **overrides)
+    base = CentroidalConfig(weights=_WEIGHTS[gait])
+    if gait in _RHO_SCALE:
+        base = replace(base, rho_scale=_RHO_SCALE[gait])
+    cfg = replace(base, **overrides)
     cfg.validate()
     return cfg
 
