@@ -1,0 +1,87 @@
+"""Whole-body kinematics against MuJoCo C and finite differences, in float64."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from centroidal import kinematics as K
+
+
+@pytest.fixture(scope="module")
+def setup(env):
+    rng = np.random.default_rng(3)
+    q = env.q0.copy()
+    q[:3] += [0.1, -0.05, 0.02]
+    quat = rng.normal(size=4)
+    q[3:7] = quat / np.linalg.norm(quat)
+    q[7:] += rng.normal(size=12) * 0.3
+    v = rng.normal(size=18)
+    return env, q, v
+
+
+def _c_data(env, q, v):
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q, v
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+def test_integrate_matches_mujoco_and_difference_inverts_it(setup):
+    env, q, v = setup
+    m = env.mj_model
+    with jax.enable_x64(True):
+        q1 = np.asarray(K.integrate(jnp.asarray(q), jnp.asarray(v), 0.01))
+        ref = q.copy()
+        mujoco.mj_integratePos(m, ref, v, 0.01)
+        np.testing.assert_allclose(q1, ref, atol=1e-12)
+        d = K.difference(jnp.asarray(q), jnp.asarray(q1))
+        np.testing.assert_allclose(d, 0.01 * v, atol=1e-12)
+        np.testing.assert_allclose(K.integrate(jnp.asarray(q), jnp.zeros(18)), q, atol=1e-15)
+
+
+def test_feet_positions_jacobian_and_jdot_match_mujoco(setup):
+    env, q, v = setup
+    m, d = _c_data(env, q, v)
+    with jax.enable_x64(True):
+        kin = K.Kinematics.from_env(env, mjx.put_model(env.mj_model))
+        qj, vj = jnp.asarray(q), jnp.asarray(v)
+        feet = np.asarray(kin.feet_pos(qj))
+        jac = np.asarray(kin.feet_jacobian(qj))
+        vel = np.asarray(kin.feet_vel(qj, vj))
+        jdv = np.asarray(kin.feet_jdot_v(qj, vj))
+    for i, b in enumerate(env.ids.foot_bodies):
+        np.testing.assert_allclose(feet[i], d.xpos[b], atol=1e-12)
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacBody(m, d, jp, jr, b)
+        np.testing.assert_allclose(jac[i], jp, atol=1e-10)
+        np.testing.assert_allclose(vel[i], jp @ v, atol=1e-10)
+        jdp, jdr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacDot(m, d, jdp, jdr, d.xpos[b], b)
+        np.testing.assert_allclose(jdv[i], jdp @ v, atol=1e-8)
+
+
+def test_centroidal_momentum_matches_mujoco(setup):
+    env, q, v = setup
+    m, d = _c_data(env, q, v)
+    mujoco.mj_subtreeVel(m, d)
+    base = env.ids.base_body
+    with jax.enable_x64(True):
+        kin = K.Kinematics.from_env(env, mjx.put_model(env.mj_model))
+        c, vc, h = (np.asarray(a) for a in kin.centroidal(jnp.asarray(q), jnp.asarray(v)))
+    np.testing.assert_allclose(c, d.subtree_com[base], atol=1e-12)
+    np.testing.assert_allclose(vc, d.subtree_linvel[base], atol=1e-10)
+    np.testing.assert_allclose(h * env.mass, d.subtree_angmom[base], atol=1e-10)
+
+
+def test_quaternion_maps_round_trip():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for w in [np.zeros(3), 1e-8 * rng.normal(size=3), rng.normal(size=3)]:
+            w = w / max(1.0, np.linalg.norm(w) / 3.0)  # angles below pi
+            np.testing.assert_allclose(K.quat_log(K.quat_exp(jnp.asarray(w))), w, atol=1e-12)
+        g = jax.grad(lambda w: K.quat_exp(w)[1])(jnp.zeros(3))  # smooth at zero
+        np.testing.assert_allclose(g, [0.5, 0, 0], atol=1e-12)
