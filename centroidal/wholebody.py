@@ -1,0 +1,116 @@
+"""The kinematic OCP of eq. 2: whole-body motion that realises the centroidal plan.
+
+Notation: T = gait.n_kinematic_knots intervals on the centroidal knot grid (the first
+T intervals of the centroidal plan); state x = [q (19), v (18)] (37,), tangent (36,);
+control u = generalised acceleration a (18,). Dynamics (explicit Euler on SE(3)):
+    q_{k+1} = q_k (+) v_k dt_k,   v_{k+1} = v_k + a_k dt_k.
+Residuals (weights named in KinematicWeights, starting from the public trot values):
+    CoM - c_plan, [CoM velocity, h] - plan (centroidal tracking),
+    feet - planned feet (stance: footholds, swing: swing trajectories),
+    posture: difference(q_nom, q) and v (base height, orientation, joints),
+    control: a.
+Solved by Gauss-Newton iLQR (ilqr.py) from the current measured state.
+
+Status (first version, not yet used by an MPC loop or tested): on a trot plan from
+standing (0.5 m/s, 5 knots) iLQR converges in 4 iterations, stance feet held to 3 mm,
+swing feet 20-50 mm off their trajectories mid-swing; 33 ms per solve on 2 CPU cores,
+but about 100 s to compile (residual Jacobians by jacfwd through MJX kinematics), which
+must come down before it goes into tests. Deviation from the public weights: joint
+acceleration 1 -> 0.01 and joint velocity 0.5 -> 0.05 (with 1 the joint accelerations
+that moving the body needs cost more than 4 cm of stance-foot slip).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from centroidal import ilqr
+from centroidal import kinematics as K
+from mjx_solo import pytree
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class KinematicWeights:
+    base_pos: Vec3 = (0.0, 0.0, 10.0)
+    base_ori: Vec3 = (1000.0, 1000.0, 1000.0)
+    joints: float = 1.0
+    base_lin_vel: Vec3 = (0.0, 0.0, 0.0)
+    base_ang_vel: Vec3 = (100.0, 100.0, 100.0)
+    joint_vel: float = 0.05
+    acc_base_lin: Vec3 = (0.0, 0.0, 1000.0)
+    acc_base_ang: Vec3 = (500.0, 500.0, 500.0)
+    acc_joints: float = 0.01
+    foot: float = 1e4
+    com: float = 0.0
+    momentum: float = 500.0
+    terminal_scale: float = 10.0
+
+    def posture(self) -> np.ndarray:
+        return np.array(self.base_pos + self.base_ori + (self.joints,) * 12
+                        + self.base_lin_vel + self.base_ang_vel + (self.joint_vel,) * 12)
+
+    def control(self) -> np.ndarray:
+        return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
+
+
+@pytree.dataclass
+class KinematicRefs:
+    """References over the kinematic horizon (T+1 knots, the last is terminal)."""
+
+    com: jnp.ndarray  # (T+1, 3)
+    com_vel: jnp.ndarray  # (T+1, 3)
+    h: jnp.ndarray  # (T+1, 3) angular momentum / mass
+    feet: jnp.ndarray  # (T+1, 4, 3)
+    q_nom: jnp.ndarray  # (T+1, 19) posture reference
+    dt: jnp.ndarray  # (T,)
+
+
+def _integrate(x, dx):
+    return jnp.concatenate([K.integrate(x[:19], dx[:18]), x[19:] + dx[18:]])
+
+
+def _difference(x, y):
+    return jnp.concatenate([K.difference(x[:19], y[:19]), y[19:] - x[19:]])
+
+
+def make_problem(kin: K.Kinematics, w: KinematicWeights) -> ilqr.ILQRProblem:
+    sw_post = jnp.sqrt(jnp.asarray(w.posture()))
+    sw_u = jnp.sqrt(jnp.asarray(w.control()))
+
+    def dynamics(x, a, k, p: KinematicRefs):
+        dt = p.dt[k]
+        return jnp.concatenate([K.integrate(x[:19], x[19:] * dt), x[19:] + a * dt])
+
+    def state_res(x, k, p: KinematicRefs):
+        q, v = x[:19], x[19:]
+        c, vc, h = kin.centroidal(q, v)
+        feet = kin.feet_pos(q)
+        post = jnp.concatenate([K.difference(p.q_nom[k], q), v])
+        return jnp.concatenate([
+            jnp.sqrt(w.com) * (c - p.com[k]),
+            jnp.sqrt(w.momentum) * jnp.concatenate([vc - p.com_vel[k], h - p.h[k]]),
+            jnp.sqrt(w.foot) * (feet - p.feet[k]).reshape(-1),
+            sw_post * post])
+
+    def residual(x, a, k, p):
+        return jnp.concatenate([state_res(x, k, p), sw_u * a])
+
+    def terminal(x, p):
+        return jnp.sqrt(w.terminal_scale) * state_res(x, p.dt.shape[0], p)
+
+    return ilqr.ILQRProblem(dynamics=dynamics, residual=residual, terminal_residual=terminal,
+                            integrate=_integrate, difference=_difference)
+
+
+def refs_from_plan(centroidal_x, feet, dt, q_nom, n: int) -> KinematicRefs:
+    """The first n intervals of a centroidal solution x (N+1, 9) and its plan's feet
+    (N+1, 4, 3), dt (N,); q_nom (19,) or (N+1, 19) the posture reference."""
+    q_nom = jnp.broadcast_to(q_nom, (centroidal_x.shape[0], 19))
+    return KinematicRefs(com=centroidal_x[: n + 1, :3], com_vel=centroidal_x[: n + 1, 3:6],
+                         h=centroidal_x[: n + 1, 6:9], feet=feet[: n + 1], q_nom=q_nom[: n + 1],
+                         dt=dt[:n])
