@@ -37,8 +37,9 @@ def meta() -> dict:
         commit = ""
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        # A copy of the tree without .git (a remote GPU machine) can name its commit.
-        "git_commit": commit or os.environ.get("SENSORLOCO_GIT_COMMIT", "unknown"),
+        # A copy of the tree (a remote GPU machine, whose .git may be absent or stale)
+        # names its commit through SENSORLOCO_GIT_COMMIT, which wins when set.
+        "git_commit": os.environ.get("SENSORLOCO_GIT_COMMIT") or commit or "unknown",
         "host": platform.node(),
         "device": device_name(),
         "n_devices": jax.device_count(),
