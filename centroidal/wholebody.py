@@ -15,9 +15,12 @@ Status (first version, not yet used by an MPC loop or tested): on a trot plan fr
 standing (0.5 m/s, 5 knots) iLQR converges in 4 iterations, stance feet held to 3 mm,
 swing feet 20-50 mm off their trajectories mid-swing; 33 ms per solve on 2 CPU cores,
 but about 100 s to compile (residual Jacobians by jacfwd through MJX kinematics), which
-must come down before it goes into tests. Deviation from the public weights: joint
-acceleration 1 -> 0.01 and joint velocity 0.5 -> 0.05 (with 1 the joint accelerations
-that moving the body needs cost more than 4 cm of stance-foot slip).
+must come down before it goes into tests (cold compiles of single pieces on 2 cores:
+feet Jacobian 4.8 s, Jacobian of the centroidal state 11 s; the terminal residual is
+linearised by a separate code path and compiles its own copy). Deviation from the
+public weights: joint acceleration 1 -> 0.01 and joint velocity 0.5 -> 0.05 (with 1
+the joint accelerations that moving the body needs cost more than 4 cm of stance-foot
+slip).
 """
 
 from __future__ import annotations
