@@ -48,9 +48,11 @@ class ILQRProblem:
 
     dynamics: Callable[[Any, Any, Any, Any], Any]  # f(x, u, k, params) -> x_next
     residual: Callable[[Any, Any, Any, Any], Any]  # r(x, u, k, params) -> (nr,)
-    terminal_residual: Callable[[Any, Any], Any]  # r_T(x, params) -> (nrT,)
+    terminal_residual: Callable[[Any, Any], Any] | None  # r_T(x, params) -> (nrT,)
     integrate: Callable[[Any, Any], Any]  # x (+) dx
     difference: Callable[[Any, Any], Any]  # dx with x (+) dx = y
+    # terminal_residual None: the terminal residual is residual(x_T, 0, T, params), so
+    # running and terminal knots share one (vmapped) linearisation and one compile.
 
 
 @pytree.dataclass
@@ -78,6 +80,11 @@ def rollout(prob: ILQRProblem, params, x0, u):
 
 def total_cost(prob: ILQRProblem, params, x, u):
     T = u.shape[0]
+    if prob.terminal_residual is None:
+        u_pad = jnp.concatenate([u, jnp.zeros_like(u[:1])])
+        r = jax.vmap(prob.residual, in_axes=(0, 0, 0, None))(x, u_pad, jnp.arange(T + 1),
+                                                             params)
+        return 0.5 * jnp.sum(r**2)
     xs = jax.tree.map(lambda a: a[:-1], x)
     r = jax.vmap(prob.residual, in_axes=(0, 0, 0, None))(xs, u, jnp.arange(T), params)
     rT = prob.terminal_residual(jax.tree.map(lambda a: a[-1], x), params)
@@ -91,11 +98,14 @@ def _linearise(prob, params, x, u):
     ndx = prob.difference(x0, x0).shape[0]
     zx, zu = jnp.zeros(ndx, u.dtype), jnp.zeros(u.shape[1], u.dtype)
 
-    def per_knot(xk, xk1, uk, k):
+    def dyn_jac(xk, xk1, uk, k):
         def g(dx, du):
             return prob.difference(xk1, prob.dynamics(prob.integrate(xk, dx), uk + du, k, params))
 
-        A, B = jax.jacfwd(g, argnums=(0, 1))(zx, zu)
+        return jax.jacfwd(g, argnums=(0, 1))(zx, zu)
+
+    def per_knot(xk, xk1, uk, k):
+        A, B = dyn_jac(xk, xk1, uk, k)
 
         def res(dx, du):
             return prob.residual(prob.integrate(xk, dx), uk + du, k, params)
@@ -106,8 +116,18 @@ def _linearise(prob, params, x, u):
 
     xs = jax.tree.map(lambda a: a[:-1], x)
     xs1 = jax.tree.map(lambda a: a[1:], x)
-    A, B, r, Rx, Ru = jax.vmap(per_knot)(xs, xs1, u, jnp.arange(T))
     xT = jax.tree.map(lambda a: a[-1], x)
+    if prob.terminal_residual is None:  # one vmapped linearisation over T+1 knots
+        def res_jac(xk, uk, k):
+            def res(dx, du):
+                return prob.residual(prob.integrate(xk, dx), uk + du, k, params)
+            return (res(zx, zu),) + jax.jacfwd(res, argnums=(0, 1))(zx, zu)
+
+        A, B = jax.vmap(lambda a, b, c, d: dyn_jac(a, b, c, d))(xs, xs1, u, jnp.arange(T))
+        u_pad = jnp.concatenate([u, jnp.zeros_like(u[:1])])
+        r, Rx, Ru = jax.vmap(res_jac)(x, u_pad, jnp.arange(T + 1))
+        return A, B, r[:-1], Rx[:-1], Ru[:-1], r[-1], Rx[-1]
+    A, B, r, Rx, Ru = jax.vmap(per_knot)(xs, xs1, u, jnp.arange(T))
 
     def resT(dx):
         return prob.terminal_residual(prob.integrate(xT, dx), params)

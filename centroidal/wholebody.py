@@ -13,11 +13,11 @@ Solved by Gauss-Newton iLQR (ilqr.py) from the current measured state.
 
 Status (first version, not yet used by an MPC loop or tested): on a trot plan from
 standing (0.5 m/s, 5 knots) iLQR converges in 4 iterations, stance feet held to 3 mm,
-swing feet 20-50 mm off their trajectories mid-swing; 33 ms per solve on 2 CPU cores,
-but about 100 s to compile (residual Jacobians by jacfwd through MJX kinematics), which
+swing feet 20-50 mm off their trajectories mid-swing; 33-37 ms per solve on 2 CPU
+cores, but about 70 s to compile cold (residual Jacobians by jacfwd through MJX
+kinematics; 100 s before running and terminal knots shared one linearisation), which
 must come down before it goes into tests (cold compiles of single pieces on 2 cores:
-feet Jacobian 4.8 s, Jacobian of the centroidal state 11 s; the terminal residual is
-linearised by a separate code path and compiles its own copy). Deviation from the
+feet Jacobian 4.8 s, Jacobian of the centroidal state 11 s). Deviation from the
 public weights: joint acceleration 1 -> 0.01 and joint velocity 0.5 -> 0.05 (with 1
 the joint accelerations that moving the body needs cost more than 4 cm of stance-foot
 slip).
@@ -100,13 +100,12 @@ def make_problem(kin: K.Kinematics, w: KinematicWeights) -> ilqr.ILQRProblem:
             jnp.sqrt(w.foot) * (feet - p.feet[k]).reshape(-1),
             sw_post * post])
 
-    def residual(x, a, k, p):
-        return jnp.concatenate([state_res(x, k, p), sw_u * a])
+    def residual(x, a, k, p):  # k = T is the terminal knot (a = 0 there)
+        last = k == p.dt.shape[0]
+        scale = jnp.where(last, jnp.sqrt(w.terminal_scale), 1.0)
+        return jnp.concatenate([scale * state_res(x, k, p), jnp.where(last, 0.0, 1.0) * sw_u * a])
 
-    def terminal(x, p):
-        return jnp.sqrt(w.terminal_scale) * state_res(x, p.dt.shape[0], p)
-
-    return ilqr.ILQRProblem(dynamics=dynamics, residual=residual, terminal_residual=terminal,
+    return ilqr.ILQRProblem(dynamics=dynamics, residual=residual, terminal_residual=None,
                             integrate=_integrate, difference=_difference)
 
 

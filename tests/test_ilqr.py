@@ -107,3 +107,23 @@ def test_batched_equals_looped_and_no_recompile(attitude):
         np.testing.assert_allclose(out.u[i], one.u, atol=1e-4)
     vsolve(x0 + 0.0)
     assert vsolve._cache_size() == 1
+
+
+def test_unified_terminal_residual_gives_the_same_solution():
+    """terminal_residual=None: residual(x_T, 0, T) is the terminal residual."""
+    with jax.enable_x64(True):
+        prob = _lq_problem()
+
+        def residual(x, u, k, p):
+            run = prob.residual(x, u, k, p)
+            term = jnp.concatenate([prob.terminal_residual(x, p), jnp.zeros(2)])
+            return jnp.where(k == T, term, run)
+
+        unified = ilqr.ILQRProblem(dynamics=prob.dynamics, residual=residual,
+                                   terminal_residual=None, integrate=prob.integrate,
+                                   difference=prob.difference)
+        cfg = ilqr.ILQRConfig(mu_init=1e-12, mu_min=1e-12)
+        a = ilqr.solve(prob, cfg, None, jnp.zeros(4), jnp.zeros((T, 2)))
+        b = ilqr.solve(unified, cfg, None, jnp.zeros(4), jnp.zeros((T, 2)))
+        np.testing.assert_allclose(b.u, a.u, atol=1e-10)
+        np.testing.assert_allclose(b.cost, a.cost, rtol=1e-12)
