@@ -78,17 +78,22 @@ def rollout(prob: ILQRProblem, params, x0, u):
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), x0, xs)
 
 
-def total_cost(prob: ILQRProblem, params, x, u):
+def _residual_knots(prob: ILQRProblem, x, u):
+    """States, controls and knot indices that `residual` is evaluated at: all T+1 knots
+    (zero control at the last) when the terminal residual is unified, else the first T."""
     T = u.shape[0]
     if prob.terminal_residual is None:
-        u_pad = jnp.concatenate([u, jnp.zeros_like(u[:1])])
-        r = jax.vmap(prob.residual, in_axes=(0, 0, 0, None))(x, u_pad, jnp.arange(T + 1),
-                                                             params)
-        return 0.5 * jnp.sum(r**2)
-    xs = jax.tree.map(lambda a: a[:-1], x)
-    r = jax.vmap(prob.residual, in_axes=(0, 0, 0, None))(xs, u, jnp.arange(T), params)
-    rT = prob.terminal_residual(jax.tree.map(lambda a: a[-1], x), params)
-    return 0.5 * (jnp.sum(r**2) + jnp.sum(rT**2))
+        return x, jnp.concatenate([u, jnp.zeros_like(u[:1])]), jnp.arange(T + 1)
+    return jax.tree.map(lambda a: a[:-1], x), u, jnp.arange(T)
+
+
+def total_cost(prob: ILQRProblem, params, x, u):
+    xs, us, ks = _residual_knots(prob, x, u)
+    r = jax.vmap(prob.residual, in_axes=(0, 0, 0, None))(xs, us, ks, params)
+    cost = jnp.sum(r**2)
+    if prob.terminal_residual is not None:
+        cost += jnp.sum(prob.terminal_residual(jax.tree.map(lambda a: a[-1], x), params) ** 2)
+    return 0.5 * cost
 
 
 def _linearise(prob, params, x, u):
@@ -104,30 +109,18 @@ def _linearise(prob, params, x, u):
 
         return jax.jacfwd(g, argnums=(0, 1))(zx, zu)
 
-    def per_knot(xk, xk1, uk, k):
-        A, B = dyn_jac(xk, xk1, uk, k)
-
+    def res_jac(xk, uk, k):
         def res(dx, du):
             return prob.residual(prob.integrate(xk, dx), uk + du, k, params)
 
-        r = res(zx, zu)
-        Rx, Ru = jax.jacfwd(res, argnums=(0, 1))(zx, zu)
-        return A, B, r, Rx, Ru
+        return (res(zx, zu),) + jax.jacfwd(res, argnums=(0, 1))(zx, zu)
 
-    xs = jax.tree.map(lambda a: a[:-1], x)
-    xs1 = jax.tree.map(lambda a: a[1:], x)
-    xT = jax.tree.map(lambda a: a[-1], x)
-    if prob.terminal_residual is None:  # one vmapped linearisation over T+1 knots
-        def res_jac(xk, uk, k):
-            def res(dx, du):
-                return prob.residual(prob.integrate(xk, dx), uk + du, k, params)
-            return (res(zx, zu),) + jax.jacfwd(res, argnums=(0, 1))(zx, zu)
-
-        A, B = jax.vmap(lambda a, b, c, d: dyn_jac(a, b, c, d))(xs, xs1, u, jnp.arange(T))
-        u_pad = jnp.concatenate([u, jnp.zeros_like(u[:1])])
-        r, Rx, Ru = jax.vmap(res_jac)(x, u_pad, jnp.arange(T + 1))
+    xs, xs1 = jax.tree.map(lambda a: a[:-1], x), jax.tree.map(lambda a: a[1:], x)
+    A, B = jax.vmap(dyn_jac)(xs, xs1, u, jnp.arange(T))
+    r, Rx, Ru = jax.vmap(res_jac)(*_residual_knots(prob, x, u))
+    if prob.terminal_residual is None:  # the last knot is the terminal one
         return A, B, r[:-1], Rx[:-1], Ru[:-1], r[-1], Rx[-1]
-    A, B, r, Rx, Ru = jax.vmap(per_knot)(xs, xs1, u, jnp.arange(T))
+    xT = jax.tree.map(lambda a: a[-1], x)
 
     def resT(dx):
         return prob.terminal_residual(prob.integrate(xT, dx), params)
