@@ -216,15 +216,25 @@ def _fresh(problem, x, f, P, U, rho_factor=1.0) -> Solution:
                     rho_factor=jnp.asarray(rho_factor, x.dtype))
 
 
+def _interp_knots(t, t_knots, a):
+    """Rows of a (N+1, d) given at t_knots, linearly interpolated at t (() or (n,)), held
+    constant past the ends: (d,) or (n, d)."""
+    return jax.vmap(lambda col: jnp.interp(t, t_knots, col), in_axes=1, out_axes=-1)(a)
+
+
+def state_at(solution: Solution, t):
+    """Planned [c, cd, h] at time(s) t: (9,) or (n, 9)."""
+    return _interp_knots(t, solution.t, solution.x)
+
+
 def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     """The previous solution shifted to the new problem's knot times (states and box
     duals interpolated, forces and dynamics duals held per interval, the last value
     repeated past the old horizon), x_0 replaced by the measurement, forces of feet
     that were not in contact before set to their share of gravity."""
     t_new, t_old = problem.t, previous.t
-    interp = jax.vmap(lambda col: jnp.interp(t_new, t_old, col), in_axes=1, out_axes=1)
-    x = interp(previous.x).at[0].set(problem.x0)
-    U = interp(previous.U)
+    x = _interp_knots(t_new, t_old, previous.x).at[0].set(problem.x0)
+    U = _interp_knots(t_new, t_old, previous.U)
     idx = jnp.clip(jnp.searchsorted(t_old[:-1], t_new[:-1] + 1e-6, side="right") - 1,
                    0, t_old.shape[0] - 2)
     f_old, P = previous.f[idx], previous.P[idx]
@@ -256,3 +266,9 @@ def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
 
     s = jax.lax.while_loop(cond, lambda s: _admm_iteration(problem, cfg, lo, hi, s), s)
     return s.replace(cost=objective(problem, cfg, s.x, s.f))
+
+
+def replan(problem: CentroidalProblem, cfg: CentroidalConfig,
+           previous: Solution | None = None) -> Solution:
+    """solve(), warm-started from the previous replan's solution, cold when None."""
+    return solve(problem, cfg, None if previous is None else warm_start(problem, previous))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from mjx_solo.env import quat_to_mat
+from mjx_solo import model as M
 
 
 def quat_mul(a, b):
@@ -29,6 +29,11 @@ def quat_mul(a, b):
                       w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
                       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
                       w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def quat_conj(q):
+    """Inverse of a unit quaternion (4,) wxyz."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_exp(w):
@@ -59,8 +64,7 @@ def integrate(q, v, dt=1.0):
 
 def difference(q0, q1):
     """Tangent d (18,) with integrate(q0, d) = q1."""
-    conj = q0[3:7] * jnp.array([1.0, -1.0, -1.0, -1.0])
-    return jnp.concatenate([q1[:3] - q0[:3], quat_log(quat_mul(conj, q1[3:7])),
+    return jnp.concatenate([q1[:3] - q0[:3], quat_log(quat_mul(quat_conj(q0[3:7]), q1[3:7])),
                             q1[7:] - q0[7:]])
 
 
@@ -77,11 +81,8 @@ class Kinematics:
     @classmethod
     def from_env(cls, env, mjx_model: mjx.Model | None = None) -> "Kinematics":
         """For env's robot; mjx_model overrides env.mjx_model (e.g. a float64 copy)."""
-        m = env.mj_model
-        root = env.ids.base_body
-        bodies = [b for b in range(m.nbody) if m.body_rootid[b] == root]
         model = env.mjx_model if mjx_model is None else mjx_model
-        return cls(model, env.ids.foot_bodies, bodies, env.mass)
+        return cls(model, env.ids.foot_bodies, M.robot_bodies(env.mj_model), env.mass)
 
     def _poses(self, q):
         d = mjx.kinematics(self.model, self._data.replace(qpos=q))
@@ -108,8 +109,7 @@ class Kinematics:
 
     def feet_jacobian(self, q):
         """(4, 3, 18) d feet_pos / d tangent: feet_vel = J @ v."""
-        jac = jax.jacfwd(lambda d: self.feet_pos(integrate(q, d)))(jnp.zeros(18, q.dtype))
-        return jac
+        return jax.jacfwd(lambda d: self.feet_pos(integrate(q, d)))(jnp.zeros(18, q.dtype))
 
     def feet_jdot_v(self, q, v):
         """(4, 3) J_dot(q, v) v: foot acceleration at zero generalised acceleration."""
@@ -139,5 +139,5 @@ class Kinematics:
         return jnp.concatenate(self.centroidal(q, v))
 
 
-__all__ = ["Kinematics", "integrate", "difference", "quat_exp", "quat_log", "quat_mul",
-           "quat_to_mat"]
+__all__ = ["Kinematics", "integrate", "difference", "quat_conj", "quat_exp", "quat_log",
+           "quat_mul"]

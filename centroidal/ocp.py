@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from centroidal import kinematics as K
 from centroidal.contact_plan import ContactPlan
 from centroidal.gaits import Gait, get_gait
 from mjx_solo import model as M
@@ -147,7 +148,7 @@ def robot_inertia() -> RobotInertia:
     height = M.standing_height(model)
     feet = np.stack([data.xpos[model.body(n).id] for n in M.C.FOOT_BODIES]) + [0, 0, height]
     root = model.body(M.C.BASE_BODY).id
-    bodies = [b for b in range(model.nbody) if model.body_rootid[b] == root]
+    bodies = M.robot_bodies(model)
     m = model.body_mass[bodies]
     com = (m[:, None] * data.xipos[bodies]).sum(0) / m.sum()
     inertia = np.zeros((3, 3))
@@ -169,16 +170,6 @@ class CentroidalProblem:
     t: jnp.ndarray  # (N+1,) knot times, used to shift warm starts
 
 
-def _log_rotation(R):
-    """(3,) rotation vector of a rotation matrix (valid away from pi)."""
-    cos = jnp.clip(0.5 * (jnp.trace(R) - 1.0), -1.0, 1.0)
-    angle = jnp.arccos(cos)
-    axis = jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    sin = jnp.sin(angle)
-    scale = jnp.where(sin > 1e-6, angle / (2.0 * jnp.where(sin > 1e-6, sin, 1.0)), 0.5)
-    return scale * axis
-
-
 def _rz(yaw):
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     o, z = jnp.ones_like(c), jnp.zeros_like(c)
@@ -198,7 +189,8 @@ def build_problem(gait: Gait, cfg: CentroidalConfig, plan: ContactPlan, x0, base
     base_quat = check_array("base_quat", base_quat, (4,))
     command = check_array("command", command, (3,))
     inertia = inertia or robot_inertia()
-    R = quat_to_mat(base_quat / jnp.linalg.norm(base_quat))
+    base_quat = base_quat / jnp.linalg.norm(base_quat)
+    R = quat_to_mat(base_quat)
     yaw0 = jnp.arctan2(R[1, 0], R[0, 0])
     off = jnp.asarray(inertia.com_offset)
     rz = _rz(plan.base_yaw)  # (N+1, 3, 3)
@@ -206,7 +198,8 @@ def build_problem(gait: Gait, cfg: CentroidalConfig, plan: ContactPlan, x0, base
     c_ref = jnp.concatenate([c_xy, jnp.full((n + 1, 1), gait.nominal_height)], -1)
     v_ref = rz @ jnp.array([command[0], command[1], 0.0])
     i_world = R @ jnp.asarray(inertia.inertia) @ R.T / inertia.mass
-    err = _log_rotation(R @ _rz(yaw0).T)
+    upright = jnp.stack([jnp.cos(0.5 * yaw0), 0.0, 0.0, jnp.sin(0.5 * yaw0)])
+    err = K.quat_log(K.quat_mul(base_quat, K.quat_conj(upright)))  # log(R R_des^T)
     h_ref = i_world @ jnp.array([0.0, 0.0, command[2]]) - jnp.asarray(cfg.weights.ori_gain) * err
     x_ref = jnp.concatenate([c_ref, v_ref, jnp.broadcast_to(h_ref, (n + 1, 3))], -1)
     return CentroidalProblem(x0=x0, x_ref=x_ref, contact=plan.contact, feet=plan.feet,

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 
-from centroidal.admm import Solution
+from centroidal.admm import Solution, state_at
 from centroidal.contact_plan import contact_plan
 from centroidal.gaits import KNOT_DT, Gait
 from centroidal.ocp import CentroidalConfig, CentroidalProblem, build_problem, robot_inertia
@@ -55,5 +54,5 @@ def follow_plans(gait: Gait, cfg: CentroidalConfig, command, n_replans: int,
         solutions.append(s)
         prev, feet = s, p.feet[1]
         t0 = round(t0 + KNOT_DT, 9)
-        x = jax.vmap(lambda col: jnp.interp(t0, s.t, col), in_axes=1)(s.x)
+        x = state_at(s, t0)
     return problems, solutions

@@ -56,8 +56,7 @@ def main() -> None:
     rows = []
     for name in args.gaits:
         gait, cfg = get_gait(name), ocp.default_config(name)
-        step = jax.jit(lambda p, prev: admm.solve(p, cfg, None if prev is None
-                                                  else admm.warm_start(p, prev)))
+        step = jax.jit(lambda p, prev: admm.replan(p, cfg, prev))
         probs, sols = scenarios.follow_plans(gait, cfg, [command.get(name, 0.3), 0.0, 0.0],
                                              13, step)
         p_ss, prev_ss = probs[-1], sols[-2]

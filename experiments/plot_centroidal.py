@@ -33,8 +33,7 @@ def main() -> None:
     rows = []
     for j, (name, speed) in enumerate(COMMAND.items()):
         gait, cfg = get_gait(name), ocp.default_config(name)
-        step = jax.jit(lambda p, prev: admm.solve(p, cfg, None if prev is None
-                                                  else admm.warm_start(p, prev)))
+        step = jax.jit(lambda p, prev: admm.replan(p, cfg, prev))
         probs, sols = scenarios.follow_plans(gait, cfg, [speed, 0.0, 0.0], 13, step)
         p, s = probs[-1], sols[-1]
         t = np.asarray(p.t)

@@ -262,6 +262,12 @@ def _standing_height(model: mujoco.MjModel) -> float:
     return float(-lowest)
 
 
+def robot_bodies(model: mujoco.MjModel) -> list[int]:
+    """Ids of the robot's bodies: the kinematic tree rooted at the base (no world, floor)."""
+    root = model.body(C.BASE_BODY).id
+    return [b for b in range(model.nbody) if model.body_rootid[b] == root]
+
+
 def total_mass(model: mujoco.MjModel) -> float:
     return float(model.body_subtreemass[model.body(C.BASE_BODY).id])
 

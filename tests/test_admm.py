@@ -10,6 +10,7 @@ import pytest
 from scipy.optimize import minimize
 
 from centroidal import admm, dynamics, ocp, scenarios
+from centroidal.contact_plan import contact_plan
 from centroidal.gaits import GAITS, get_gait
 
 COMMAND = {"trot": 0.5, "bound": 0.3, "jump": 0.3, "air_bound": 0.3, "gallop": 0.3,
@@ -17,8 +18,7 @@ COMMAND = {"trot": 0.5, "bound": 0.3, "jump": 0.3, "air_bound": 0.3, "gallop": 0
 
 
 def _solver(cfg):
-    return jax.jit(lambda p, prev: admm.solve(p, cfg, None if prev is None
-                                              else admm.warm_start(p, prev)))
+    return jax.jit(lambda p, prev: admm.replan(p, cfg, prev))
 
 
 @pytest.mark.parametrize("name", list(GAITS))
@@ -160,17 +160,12 @@ def test_bad_inputs_raise_clear_errors():
     bad = scenarios.standing_state().at[4].set(jnp.nan)
     with pytest.raises(ValueError, match="non-finite"):
         scenarios.nominal_problem(gait, cfg, [0.5, 0.0, 0.0], x0=bad)
-    plan_other = scenarios.nominal_problem(get_gait("jump"), cfg, [0.0, 0.0, 0.0])
+    feet = jnp.asarray(ocp.robot_inertia().feet)
+    plan_jump = contact_plan(get_gait("jump"), 0.0, jnp.zeros(2), 0.0, jnp.zeros(2), feet,
+                             jnp.zeros(3))
     with pytest.raises(ValueError, match="intervals"):
-        ocp.build_problem(gait, cfg, replace_plan(plan_other), scenarios.standing_state(),
+        ocp.build_problem(gait, cfg, plan_jump, scenarios.standing_state(),
                           jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
-
-
-def replace_plan(p):
-    from centroidal.contact_plan import ContactPlan
-    n = p.t.shape[0]
-    return ContactPlan(t=p.t, dt=p.dt, contact=p.contact, phase=jnp.zeros(n), feet=p.feet,
-                       base_xy=jnp.zeros((n, 2)), base_yaw=jnp.zeros(n))
 
 
 def test_config_is_hashable_and_static():
