@@ -1,7 +1,7 @@
 """Contact plans: contact flags, footholds and swing-foot trajectories over a horizon.
 
 Notation: N = gait.n_knots intervals, knots k = 0..N at times t_k; the first interval
-is shortened so that t_1 lands on the 0.05 s grid. n_feet = 4 (FL, FR, HL, HR).
+is shortened so that t_1 lands on the 0.05 s grid (it is at most 0.05 s + GRID_TOL). n_feet = 4 (FL, FR, HL, HR).
 
 Footholds (Raibert-style with velocity feedback), for a stance that starts at t_td:
     p = hip(t_td) + 0.5 * v_des * T * stance + k_v * (v - v_des)
@@ -30,12 +30,13 @@ HIP_XY = np.array([[0.1946, 0.1015], [0.1946, -0.1015], [-0.1946, 0.1015],
                    [-0.1946, -0.1015]])  # HAA joint (0.0875) + HFE offset (0.014), base frame
 HIP_WIDEN = 0.04
 K_VEL = 0.05
+GRID_TOL = 1e-4  # s, see knot_times
 
 
 @pytree.dataclass
 class ContactPlan:
     t: jnp.ndarray  # (N+1,) knot times [s]
-    dt: jnp.ndarray  # (N,) interval durations; dt[0] <= KNOT_DT
+    dt: jnp.ndarray  # (N,) interval durations; dt[0] <= KNOT_DT + GRID_TOL
     contact: jnp.ndarray  # (N+1, 4) 1 in stance
     phase: jnp.ndarray  # (N+1,) gait phase in [0, 1)
     feet: jnp.ndarray  # (N+1, 4, 3) foothold (stance) or swing position (foot frame)
@@ -44,8 +45,10 @@ class ContactPlan:
 
 
 def knot_times(t0, n_knots: int):
-    """(N+1,) knot times: t0, then the 0.05 s grid points after t0."""
-    first = jnp.ceil(t0 / KNOT_DT + 1e-6) * KNOT_DT
+    """(N+1,) knot times: t0, then the 0.05 s grid points after t0. A t0 within
+    GRID_TOL of a grid point counts as on it (a clock summed in float32 drifts off the
+    grid; without this, a replan at 0.2999999 s would get a first interval of 1e-7 s)."""
+    first = (jnp.floor(t0 / KNOT_DT + GRID_TOL / KNOT_DT) + 1.0) * KNOT_DT
     return jnp.concatenate([jnp.reshape(t0, (1,)),
                             first + KNOT_DT * jnp.arange(n_knots)])
 

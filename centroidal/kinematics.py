@@ -5,7 +5,9 @@ v (18,) = [base linear velocity (3, world), base angular velocity (3, base frame
 joints (12)], MuJoCo's free-joint convention. The tangent space of q is that of v:
     integrate(q, v, dt) = q (+) v dt   (position + v dt, quaternion * exp(w dt / 2)),
     difference(q0, q1) = the tangent d with integrate(q0, d, 1) = q1.
-Velocities, Jacobians and J_dot v are derivatives of forward kinematics along the
+Forward kinematics is TreeFK (the model's tree written out in JAX, not mjx.kinematics:
+its derivatives compile in seconds). Velocities, Jacobians and J_dot v are derivatives
+of forward kinematics along the
 curve eps -> integrate(q, v, eps), taken by jax.jvp / jax.jacfwd: exact (no finite
 differences), in the same convention as MuJoCo's mj_jac* functions.
 
@@ -17,9 +19,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+import mujoco
+import numpy as np
 
 from mjx_solo import model as M
+from mjx_solo.env import quat_to_mat
 
 
 def quat_mul(a, b):
@@ -68,25 +72,86 @@ def difference(q0, q1):
                             q1[7:] - q0[7:]])
 
 
+def _axis_rotation(axis, angle):
+    """Rotation matrix about a unit axis (3,) (numpy constant) by angle ()."""
+    a = np.asarray(axis, dtype=np.float64)
+    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + jnp.sin(angle) * skew + (1 - jnp.cos(angle)) * (skew @ skew)
+
+
+class TreeFK:
+    """Forward kinematics of a MuJoCo kinematic tree of free and hinge joints, written
+    out body by body (a static Python loop over the model's constants): a far smaller
+    graph than mjx.kinematics, so its derivatives compile in seconds on a CPU."""
+
+    def __init__(self, mj_model):
+        m = mj_model
+        self.nbody = m.nbody
+        self.parent = [int(p) for p in m.body_parentid]
+        self.pos = np.array(m.body_pos, dtype=np.float64)
+        self.rot = np.zeros((m.nbody, 3, 3))
+        for b in range(m.nbody):
+            mujoco.mju_quat2Mat(self.rot[b].reshape(-1), m.body_quat[b])
+        self.joints = []  # per body: list of (type, qpos address, axis, anchor)
+        for b in range(m.nbody):
+            js = []
+            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                kind = int(m.jnt_type[j])
+                if kind not in (mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_HINGE):
+                    raise ValueError(f"TreeFK supports free and hinge joints, body {b} has "
+                                     f"joint type {kind}")
+                if kind == mujoco.mjtJoint.mjJNT_FREE and self.parent[b] != 0:
+                    raise ValueError("TreeFK: a free joint must belong to a child of world")
+                js.append((kind, int(m.jnt_qposadr[j]), np.array(m.jnt_axis[j], np.float64),
+                           np.array(m.jnt_pos[j], np.float64)))
+            self.joints.append(js)
+        self.ipos = np.array(m.body_ipos, dtype=np.float64)
+        self.irot = np.zeros((m.nbody, 3, 3))
+        for b in range(m.nbody):
+            mujoco.mju_quat2Mat(self.irot[b].reshape(-1), m.body_iquat[b])
+
+    def __call__(self, q):
+        """Body frames xpos (nbody, 3), xmat (nbody, 3, 3), and inertial frames xipos
+        (nbody, 3), ximat (nbody, 3, 3), as mj_kinematics writes them."""
+        pos, rot = [jnp.zeros(3, q.dtype)], [jnp.eye(3, dtype=q.dtype)]
+        for b in range(1, self.nbody):
+            p_par, r_par = pos[self.parent[b]], rot[self.parent[b]]
+            p = p_par + r_par @ self.pos[b]
+            r = r_par @ self.rot[b]
+            for kind, adr, axis, anchor in self.joints[b]:
+                if kind == mujoco.mjtJoint.mjJNT_FREE:
+                    p, r = q[adr:adr + 3], quat_to_mat(q[adr + 3:adr + 7])
+                else:
+                    a_world = p + r @ anchor
+                    r = r @ _axis_rotation(axis, q[adr])
+                    p = a_world - r @ anchor
+            pos.append(p)
+            rot.append(r)
+        xpos, xmat = jnp.stack(pos), jnp.stack(rot)
+        xipos = xpos + jnp.einsum("bij,bj->bi", xmat, self.ipos)
+        ximat = xmat @ self.irot
+        return xpos, xmat, xipos, ximat
+
+
 class Kinematics:
     """Forward kinematics quantities for one robot (vmap for a batch)."""
 
-    def __init__(self, mjx_model: mjx.Model, foot_bodies, robot_bodies, mass: float):
-        self.model = mjx_model
-        self.feet = jnp.asarray(foot_bodies)
-        self.bodies = jnp.asarray(robot_bodies)
+    def __init__(self, mj_model, foot_bodies, robot_bodies, mass: float):
+        self.fk = TreeFK(mj_model)
+        self.feet = np.asarray(foot_bodies)
+        self.bodies = np.asarray(robot_bodies)
         self.mass = mass
-        self._data = mjx.make_data(mjx_model)
+        self.body_mass = np.array(mj_model.body_mass, dtype=np.float64)
+        self.body_inertia = np.array(mj_model.body_inertia, dtype=np.float64)
 
     @classmethod
-    def from_env(cls, env, mjx_model: mjx.Model | None = None) -> "Kinematics":
-        """For env's robot; mjx_model overrides env.mjx_model (e.g. a float64 copy)."""
-        model = env.mjx_model if mjx_model is None else mjx_model
-        return cls(model, env.ids.foot_bodies, M.robot_bodies(env.mj_model), env.mass)
+    def from_env(cls, env) -> "Kinematics":
+        """For env's robot (constants in float64; results take the dtype of q)."""
+        return cls(env.mj_model, env.ids.foot_bodies, M.robot_bodies(env.mj_model), env.mass)
 
     def _poses(self, q):
-        d = mjx.kinematics(self.model, self._data.replace(qpos=q))
-        return d.xpos, d.xipos, d.ximat
+        xpos, _, xipos, ximat = self.fk(q)
+        return xpos, xipos, ximat
 
     def feet_pos(self, q):
         """(4, 3) foot frame origins (world)."""
@@ -95,7 +160,7 @@ class Kinematics:
     def com(self, q):
         """(3,) centre of mass."""
         _, xipos, _ = self._poses(q)
-        m = self.model.body_mass[self.bodies]
+        m = self.body_mass[self.bodies]
         return (m[:, None] * xipos[self.bodies]).sum(0) / m.sum()
 
     def _along(self, fn, q, v):
@@ -122,14 +187,14 @@ class Kinematics:
         """CoM c (3,), CoM velocity (3,), angular momentum about the CoM / mass (3,)."""
         (xipos, ximat), (vel, dmat) = self._along(lambda x: self._poses(x)[1:], q, v)
         b = self.bodies
-        m = self.model.body_mass[b]
+        m = self.body_mass[b]
         p, dp = xipos[b], vel[b]
         R, dR = ximat[b], dmat[b]
         c = (m[:, None] * p).sum(0) / m.sum()
         vc = (m[:, None] * dp).sum(0) / m.sum()
         w_hat = dR @ jnp.swapaxes(R, -1, -2)  # world angular velocity, skew
         w = jnp.stack([w_hat[:, 2, 1], w_hat[:, 0, 2], w_hat[:, 1, 0]], -1)
-        inertia = self.model.body_inertia[b]  # principal, in the inertial frame
+        inertia = self.body_inertia[b]  # principal, in the inertial frame
         i_w = jnp.einsum("bij,bj,bkj,bk->bi", R, inertia, R, w)  # R diag(I) R^T w
         k = (i_w + m[:, None] * jnp.cross(p - c, dp - vc)).sum(0)
         return c, vc, k / m.sum()
@@ -139,5 +204,6 @@ class Kinematics:
         return jnp.concatenate(self.centroidal(q, v))
 
 
-__all__ = ["Kinematics", "integrate", "difference", "quat_conj", "quat_exp", "quat_log",
+__all__ = ["Kinematics", "TreeFK", "integrate", "difference", "quat_conj", "quat_exp",
+           "quat_log",
            "quat_mul"]

@@ -132,7 +132,9 @@ class SoloEnv:
         xfrc = xfrc.at[self.ids.base_body].set(jnp.where(active, p.wrench, 0.0))
         data = state.data.replace(ctrl=tau, xfrc_applied=xfrc)
         data = mjx.step(self.mjx_model, data)
-        return state.replace(data=data, t=state.t + self.dt)
+        # t = (steps + 1) dt, re-quantised every step: a float32 sum of 0.001 drifts by
+        # milliseconds over 10 s, enough to move replans off the 0.05 s knot grid.
+        return state.replace(data=data, t=(jnp.round(state.t / self.dt) + 1.0) * self.dt)
 
     def with_push(self, state: EnvState, wrench, t_start, duration) -> EnvState:
         """Schedule a push: wrench (6,) on the base for duration seconds from t_start."""

@@ -79,3 +79,11 @@ def test_batched_equals_looped():
         np.testing.assert_allclose(batched.feet[i], one.feet, atol=1e-6)
         np.testing.assert_array_equal(batched.contact[i], one.contact)
     assert knot_times(jnp.float32(0.1), 3).shape == (4,)
+
+
+def test_clock_drift_off_the_grid_keeps_a_full_first_interval():
+    for t0 in [0.3 - 3e-7, 0.3, 0.3 + 3e-7, 9.95 - 5e-5]:
+        t = np.asarray(knot_times(jnp.float32(t0), 3))
+        assert abs(t[1] - t0 - KNOT_DT) < 1e-4, (t0, t)
+    t = np.asarray(knot_times(jnp.float32(0.349), 2))
+    assert t[1] == pytest.approx(0.35, abs=1e-6)

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from centroidal import kinematics as K
 
@@ -47,7 +46,7 @@ def test_feet_positions_jacobian_and_jdot_match_mujoco(setup):
     env, q, v = setup
     m, d = _c_data(env, q, v)
     with jax.enable_x64(True):
-        kin = K.Kinematics.from_env(env, mjx.put_model(env.mj_model))
+        kin = K.Kinematics.from_env(env)
         qj, vj = jnp.asarray(q), jnp.asarray(v)
         feet = np.asarray(kin.feet_pos(qj))
         jac = np.asarray(kin.feet_jacobian(qj))
@@ -70,7 +69,7 @@ def test_centroidal_momentum_matches_mujoco(setup):
     mujoco.mj_subtreeVel(m, d)
     base = env.ids.base_body
     with jax.enable_x64(True):
-        kin = K.Kinematics.from_env(env, mjx.put_model(env.mj_model))
+        kin = K.Kinematics.from_env(env)
         c, vc, h = (np.asarray(a) for a in kin.centroidal(jnp.asarray(q), jnp.asarray(v)))
     np.testing.assert_allclose(c, d.subtree_com[base], atol=1e-12)
     np.testing.assert_allclose(vc, d.subtree_linvel[base], atol=1e-10)

@@ -1,0 +1,216 @@
+"""The NMPC expert in closed loop: replan at 20 Hz, torques at 1 kHz, batched in MJX.
+
+Every 0.05 s (one centroidal knot), from the measured (ground-truth) state q (19,),
+v (18,) of each robot:
+    contact plan (gait, time, base pose, velocity command) -> centroidal OCP by ADMM,
+    warm-started from the previous replan -> kinematic OCP by iLQR from (q, v),
+    warm-started with the previous accelerations shifted by one knot -> Plan;
+and every 1 ms the controller of eq. 3 reads the plan at the current time. With a
+solve delay of d ms the old plan keeps running for d ms after a replan starts (the
+new one is computed from the state at the start, as on a robot).
+
+    expert = Expert(env, "trot")
+    mpc = expert.init(env_state, command)          # cold solve at the current state
+    env_state, mpc, traj = expert.rollout(env_state, mpc, command, n_replans)
+
+Everything is pure and vmappable over robots; Expert itself is static configuration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from centroidal import admm, ilqr, ocp, wbc
+from centroidal import kinematics as K
+from centroidal import wholebody as W
+from centroidal.contact_plan import contact_plan
+from centroidal.gaits import KNOT_DT, get_gait
+from mjx_solo import pytree
+from mjx_solo.env import EnvState, SoloEnv
+from mjx_solo.validate import check_array
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    gait: str = "trot"
+    delay_ms: int = 0  # solve delay: the old plan runs this long after a replan starts
+    ilqr: ilqr.ILQRConfig = field(default_factory=lambda: ilqr.ILQRConfig(max_iters=10))
+    weights: W.KinematicWeights = field(default_factory=W.KinematicWeights)
+    centroidal: dict = field(default_factory=dict)  # overrides of ocp.default_config
+    gait_overrides: dict = field(default_factory=dict)  # overrides of get_gait
+
+
+@pytree.dataclass
+class MPCState:
+    t: jnp.ndarray  # () time of the last replan [s]
+    centroidal: admm.Solution  # last centroidal solution (warm start of the next)
+    u: jnp.ndarray  # (T, 18) last kinematic accelerations (warm start of the next)
+    plan: wbc.Plan  # the plan being executed
+    admm_iters: jnp.ndarray  # () iterations of the last replan
+    admm_converged: jnp.ndarray
+    ilqr_iters: jnp.ndarray
+    ilqr_converged: jnp.ndarray
+
+
+@pytree.dataclass
+class Trajectory:
+    """Per logged step (every log_every ms) and per replan, leading axes (time, ...)."""
+
+    t: jnp.ndarray  # (S,)
+    q: jnp.ndarray  # (S, 19)
+    v: jnp.ndarray  # (S, 18)
+    tau: jnp.ndarray  # (S, 12)
+    contact: jnp.ndarray  # (S, 4) measured foot contacts
+    failed: jnp.ndarray  # (S,) bool, sticky: set from the first failure on
+    plan_f: jnp.ndarray  # (R, 4, 3) planned forces of each replan's first interval [N]
+    plan_contact: jnp.ndarray  # (R, 4)
+    admm_iters: jnp.ndarray  # (R,)
+    admm_converged: jnp.ndarray  # (R,)
+    ilqr_iters: jnp.ndarray  # (R,)
+    ilqr_converged: jnp.ndarray  # (R,)
+
+
+def _yaw(quat):
+    w, x, y, z = quat
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+class Expert:
+    """Static part of the expert for one gait: models, configs, compiled-in weights."""
+
+    def __init__(self, env: SoloEnv, config: ExpertConfig | str = ExpertConfig()):
+        if isinstance(config, str):
+            config = ExpertConfig(gait=config)
+        config.ilqr.validate()
+        self.config = config
+        self.env = env
+        self.gait = get_gait(config.gait, **config.gait_overrides)
+        self.ccfg = ocp.default_config(config.gait, **config.centroidal)
+        self.inertia = ocp.robot_inertia()
+        self.kin = K.Kinematics.from_env(env)
+        self.ctl = wbc.WholeBodyController(env.mj_model, self.kin, self.gait.kp, self.gait.kd,
+                                           env.torque_limit)
+        self.problem = W.make_problem(self.kin, config.weights)
+        self.n_kin = self.gait.n_kinematic_knots
+        steps = KNOT_DT / env.dt
+        if abs(steps - round(steps)) > 1e-6:
+            raise ValueError(f"env.dt {env.dt} must divide the knot spacing {KNOT_DT}")
+        self.steps_per_replan = int(round(steps))
+        if not 0 <= config.delay_ms < self.steps_per_replan:
+            raise ValueError(f"delay_ms must be in [0, {self.steps_per_replan}), got "
+                             f"{config.delay_ms}")
+        self.q_nom_joints = jnp.asarray(env.q0[7:], jnp.float32)
+
+    # ------------------------------------------------------------------ replan
+    def _problem(self, t, q, v, command):
+        plan = contact_plan(self.gait, t, q[:2], _yaw(q[3:7]), v[:2], self.kin.feet_pos(q),
+                            command)
+        x0 = self.kin.centroidal_state(q, v)
+        return plan, ocp.build_problem(self.gait, self.ccfg, plan, x0, q[3:7], command,
+                                       self.inertia)
+
+    def _kinematic(self, plan, problem, sol, q, v, u_init):
+        n = self.n_kin
+        z = problem.x_ref[:, 2] - self.inertia.com_offset[2]
+        half = 0.5 * plan.base_yaw
+        quat = jnp.stack([jnp.cos(half), 0 * half, 0 * half, jnp.sin(half)], -1)
+        q_nom = jnp.concatenate([plan.base_xy, z[:, None], quat,
+                                 jnp.broadcast_to(self.q_nom_joints, (z.shape[0], 12))], -1)
+        refs = W.refs_from_plan(sol.x, plan.feet, plan.dt, q_nom, n)
+        x0 = jnp.concatenate([q, v])
+        ks = ilqr.solve(self.problem, self.config.ilqr, refs, x0, u_init)
+        new = wbc.Plan(t=plan.t[: n + 1], q=ks.x[:, :19], v=ks.x[:, 19:], a=ks.u,
+                       f=sol.f[:n] * self.env.mass, contact=plan.contact[:n])
+        return ks, new
+
+    def init(self, state: EnvState, command) -> MPCState:
+        """Cold solve at the state's time and measured (ground-truth) state."""
+        command = check_array("command", command, (3,))
+        q, v = state.data.qpos, state.data.qvel
+        plan, problem = self._problem(state.t, q, v, command)
+        sol = admm.replan(problem, self.ccfg, None)
+        ks, new = self._kinematic(plan, problem, sol, q, v, jnp.zeros((self.n_kin, 18)))
+        return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
+                        admm_converged=sol.converged, ilqr_iters=ks.iters,
+                        ilqr_converged=ks.converged)
+
+    def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
+        """Warm-started replan at the state's time; returns the new MPC state (whose
+        plan is the new one) and the plan that ran before it (for the solve delay)."""
+        q, v = state.data.qpos, state.data.qvel
+        plan, problem = self._problem(state.t, q, v, command)
+        sol = admm.replan(problem, self.ccfg, mpc.centroidal)
+        u_init = jnp.concatenate([mpc.u[1:], mpc.u[-1:]])
+        ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
+        out = MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
+                       admm_converged=sol.converged, ilqr_iters=ks.iters,
+                       ilqr_converged=ks.converged)
+        return out, mpc.plan
+
+    # ----------------------------------------------------------------- control
+    def torque(self, plan: wbc.Plan, state: EnvState):
+        """(12,) eq. 3 from the plan at the state's time."""
+        q_d, v_d, a_d, f, contact = wbc.plan_at(plan, state.t)
+        return self.ctl.torque(q_d, v_d, a_d, f, state.data.qpos, state.data.qvel, contact)
+
+    def rollout(self, state: EnvState, mpc: MPCState, command, n_replans: int,
+                log_every: int = 1):
+        """n_replans periods of 0.05 s (replan, then 50 steps of 1 ms) for one robot.
+        Returns the final env and MPC states and the Trajectory. Not jitted here: jit
+        (and vmap) the caller, e.g. jax.jit(jax.vmap(expert.rollout, ...))."""
+        env, n = self.env, self.steps_per_replan
+        if n % log_every:
+            raise ValueError(f"log_every must divide {n}, got {log_every}")
+        command = check_array("command", command, (3,))
+        delay = self.config.delay_ms
+
+        def ms_step(carry, i):
+            s, plan_old, plan_new, failed = carry
+            plan = jax.tree.map(lambda a, b: jnp.where(i < delay, a, b), plan_old, plan_new)
+            tau = self.torque(plan, s)
+            s = env.step(s, tau)
+            failed = failed | env.failure(s)
+            return (s, plan_old, plan_new, failed), tau
+
+        def log_block(carry, i0):
+            carry, taus = jax.lax.scan(ms_step, carry, i0 + jnp.arange(log_every))
+            s, failed = carry[0], carry[3]
+            row = (s.t, s.data.qpos, s.data.qvel, taus[-1], env.foot_contacts(s), failed)
+            return carry, row
+
+        def period(carry, _):
+            s, mpc, failed = carry
+            mpc, old = self.replan(mpc, s, command)
+            (s, _, _, failed), rows = jax.lax.scan(
+                log_block, (s, old, mpc.plan, failed), jnp.arange(0, n, log_every))
+            per = (mpc.plan.f[0], mpc.plan.contact[0], mpc.admm_iters, mpc.admm_converged,
+                   mpc.ilqr_iters, mpc.ilqr_converged)
+            return (s, mpc, failed), (rows, per)
+
+        failed0 = env.failure(state)
+        (state, mpc, _), (rows, per) = jax.lax.scan(period, (state, mpc, failed0), None,
+                                                    n_replans)
+        flat = [r.reshape((-1,) + r.shape[2:]) for r in rows]
+        traj = Trajectory(*flat, *per)
+        return state, mpc, traj
+
+
+def summary(traj: Trajectory, command, t_from: float = 0.0) -> dict:
+    """Numbers of one rollout (numpy): survived, mean forward velocity error and base
+    height over t >= t_from (velocities in the heading frame)."""
+    t = np.asarray(traj.t)
+    sel = t >= t_from - 1e-9
+    q, v = np.asarray(traj.q)[sel], np.asarray(traj.v)[sel]
+    yaw = np.asarray(jax.vmap(_yaw)(jnp.asarray(q[:, 3:7])))
+    v_fwd = np.cos(yaw) * v[:, 0] + np.sin(yaw) * v[:, 1]
+    return dict(survived=not bool(np.asarray(traj.failed)[-1]),
+                v_forward=float(v_fwd.mean()),
+                velocity_error=float(abs(v_fwd.mean() - float(command[0]))),
+                height=float(q[:, 2].mean()))
+
+
+__all__ = ["Expert", "ExpertConfig", "MPCState", "Trajectory", "summary"]

@@ -1,0 +1,108 @@
+"""Whole-body control (eq. 3): inverse-dynamics feedforward plus low-impedance joint PD.
+
+Notation: q (19,), v (18,), a (18,) as in kinematics.py; forces f (4, 3) in newtons,
+world frame, one per foot (FL, FR, HL, HR); tau (12,) joint torques.
+
+    tau = [ID(q_d, v_d, a_d) - sum_j J_j(q_d)^T f_j]_actuated + kp (q_d - q) + kd (v_d - v)
+
+ID is MuJoCo's inverse dynamics (mass matrix with rotor armature, bias forces, joint
+damping) on a copy of the model with contacts disabled, so only the planned forces
+act. The plan (Plan) is piecewise on the knot grid of the MPC: q, v at knots, a and f
+constant per interval, and it is read at any time t consistently with the kinematic
+OCP's Euler integration (q(t) = q_k (+) v_k (t - t_k), v(t) = v_k + a_k (t - t_k)),
+which is the linear interpolation to 1 ms of eq. 3.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from centroidal import kinematics as K
+from mjx_solo import pytree
+
+
+@pytree.dataclass
+class Plan:
+    """A whole-body plan over T intervals: what the controller reads between replans."""
+
+    t: jnp.ndarray  # (T+1,) knot times [s]
+    q: jnp.ndarray  # (T+1, 19)
+    v: jnp.ndarray  # (T+1, 18)
+    a: jnp.ndarray  # (T, 18) generalised accelerations per interval
+    f: jnp.ndarray  # (T, 4, 3) contact forces per interval [N], world frame
+    contact: jnp.ndarray  # (T, 4) planned stance flags per interval
+
+
+def plan_at(plan: Plan, t):
+    """Desired q (19,), v (18,), a (18,), f (4, 3), contact (4,) at time t (beyond the
+    last knot the last interval is extrapolated)."""
+    n = plan.a.shape[0]
+    k = jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, n - 1)
+    tau = t - plan.t[k]
+    q = K.integrate(plan.q[k], plan.v[k], tau)
+    v = plan.v[k] + plan.a[k] * tau
+    return q, v, plan.a[k], plan.f[k], plan.contact[k]
+
+
+class WholeBodyController:
+    """Feedforward + PD for one robot (vmap for a batch); static model data only."""
+
+    def __init__(self, mj_model: mujoco.MjModel, kin: K.Kinematics, kp: float, kd: float,
+                 torque_limit: float, acceleration: str = "consistent"):
+        if kp < 0 or kd < 0 or torque_limit <= 0:
+            raise ValueError(f"need kp, kd >= 0 and torque_limit > 0, got {kp}, {kd}, "
+                             f"{torque_limit}")
+        free = copy.copy(mj_model)
+        free.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        free.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        self.model = mjx.put_model(free)
+        self._data = mjx.make_data(self.model)
+        self.kin = kin
+        self.kp, self.kd, self.torque_limit = kp, kd, torque_limit
+        if acceleration not in ("plan", "consistent"):
+            raise ValueError(f"acceleration must be 'plan' or 'consistent', got {acceleration!r}")
+        self.acceleration = acceleration
+
+    def inverse_dynamics(self, q, v, a):
+        """(18,) generalised forces M(q) a + bias(q, v) - passive(v) (no contacts)."""
+        d = self._data.replace(qpos=q, qvel=v, qacc=a)
+        return mjx.inverse(self.model, d).qfrc_inverse
+
+    def feedforward(self, q, v, a, f, contact=None):
+        """(12,) joint torques realising (q, v, a) with the contact forces f (4, 3).
+
+        acceleration="plan": eq. 3 as written, a from the kinematic plan.
+        "consistent": a is first made consistent with f and the planned contacts
+        (contact (4,), 1 = stance): the base rows of the equations of motion balance
+        (M_b a + bias_b = [J^T f]_b), stance feet do not accelerate (J_i a = -Jdot_i v),
+        swing-leg joints keep the plan's accelerations; 18 equations for a (18,). The
+        kinematic plan (knots 0.05 s apart) otherwise starts moving a foot towards its
+        lift-off point while it still carries load, which the feet turn into braking
+        forces (measured: up to 2 N against planned +1 N)."""
+        jac = self.kin.feet_jacobian(q)  # (4, 3, 18)
+        d = mjx.inverse(self.model, self._data.replace(qpos=q, qvel=v, qacc=a))
+        jtf = jnp.einsum("fij,fi->j", jac, f)
+        if self.acceleration == "plan":
+            return (d.qfrc_inverse - jtf)[6:]
+        m = mjx.full_m(self.model, d)
+        bias = d.qfrc_inverse - m @ a
+        contact = (jnp.abs(f).sum(-1) > 0).astype(q.dtype) if contact is None else contact
+        jdv = self.kin.feet_jdot_v(q, v)  # (4, 3)
+        sel = jnp.eye(18, dtype=q.dtype)[6:].reshape(4, 3, 18)  # leg joint rows
+        st = contact[:, None, None]
+        rows = jnp.concatenate([m[:6], (st * jac + (1 - st) * sel).reshape(12, 18)])
+        leg_a = a[6:].reshape(4, 3)
+        rhs = jnp.concatenate([jtf[:6] - bias[:6],
+                               (st[..., 0] * -jdv + (1 - st[..., 0]) * leg_a).reshape(12)])
+        a_c = jnp.linalg.solve(rows, rhs)
+        return (m @ a_c + bias - jtf)[6:]
+
+    def torque(self, q_des, v_des, a_des, f, q, v, contact=None):
+        """(12,) eq. 3 at the measured q (19,), v (18,), clipped to the torque limit."""
+        tau = self.feedforward(q_des, v_des, a_des, f, contact)
+        tau += self.kp * (q_des[7:] - q[7:]) + self.kd * (v_des[6:] - v[6:])
+        return jnp.clip(tau, -self.torque_limit, self.torque_limit)
