@@ -1,7 +1,8 @@
 """Contact plans: contact flags, footholds and swing-foot trajectories over a horizon.
 
 Notation: N = gait.n_knots intervals, knots k = 0..N at times t_k; the first interval
-is shortened so that t_1 lands on the 0.05 s grid (it is at most 0.05 s + GRID_TOL). n_feet = 4 (FL, FR, HL, HR).
+is shortened so that t_1 lands on the 0.05 s grid (it is at most 0.05 s + GRID_TOL).
+n_feet = 4 (FL, FR, HL, HR).
 
 Footholds (Raibert-style with velocity feedback), for a stance that starts at t_td:
     p = hip(t_td) + 0.5 * v_des * T * stance + k_v * (v - v_des)
@@ -12,7 +13,8 @@ position. Deviation from the public notes: the velocity feedback enters with a p
 sign (stepping further in the direction of excess velocity decelerates the robot,
 as in Raibert's rule).
 Swing feet move from their lift-off point to the next foothold with a quintic
-time-scaling in x, y and a z bump 64 s³(1-s)³ (apex = step_height at mid-swing).
+time-scaling in x, y and a z bump 16 s²(1-s)² (apex = step_height at mid-swing; the
+flatter 64 s³(1-s)³ left the foot 2 mm up 20 ms into the swing, and hind feet dragged).
 
 Everything is a pure function of arrays with fixed shapes, vmappable over robots.
 """
@@ -101,7 +103,7 @@ def contact_plan(gait: Gait, t0, base_xy, yaw, v_meas_xy, feet_now, command) -> 
     s = jnp.clip((t[:, None] - t_lo) / jnp.maximum(T - st, 1e-6), 0.0, 1.0)
     blend = 10 * s**3 - 15 * s**4 + 6 * s**5
     swing_xy = prev + blend[..., None] * (hold - prev)
-    bump = 64 * s**3 * (1 - s) ** 3 * gait.step_height
+    bump = 16 * s**2 * (1 - s) ** 2 * gait.step_height
     xy = jnp.where(stance[..., None], hold, swing_xy)
     z = ground + jnp.where(stance, 0.0, bump)
     base, yw = predict_base(jnp.broadcast_to(base_xy, (n + 1, 2)),

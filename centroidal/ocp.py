@@ -103,12 +103,19 @@ class CentroidalConfig:
             raise ValueError("force weights must be > 0 (they make the force step strongly convex)")
 
 
-_TROT = CentroidalWeights()
+# Orientation gains: the public values x 0.25. With h = k / m, the public gains ask for
+# a body rate of about 25 rad/s per rad of roll or pitch error (gain / (I / m)); with
+# replans 0.05 s apart that loop overshoots and the closed-loop trot rolled over in
+# 1-2 s (x 2: 0.7 s, x 0.5: ok for 3 s, x 0.25: ok for 10 s, measured at 0.5 m/s).
+_ORI_SCALE = 0.25
+_TROT = CentroidalWeights(ori_gain=tuple(_ORI_SCALE * g for g in (0.3, 0.5, 0.4)))
 _BOUND = replace(_TROT, com=(1e-5, 1e-5, 5e4), com_vel=(10.0, 10.0, 1e3),
-                 ang_mom=(5e3, 1e4, 5e3), ori_gain=(0.2, 0.8, 0.8))
+                 ang_mom=(5e3, 1e4, 5e3),
+                 ori_gain=tuple(_ORI_SCALE * g for g in (0.2, 0.8, 0.8)))
 _WEIGHTS = {
     "trot": _TROT, "walk": _TROT, "pace": _TROT, "stand": _TROT,
-    "jump": replace(_TROT, force=(10.0, 10.0, 15.0), ori_gain=(0.2, 0.5, 0.4)),
+    "jump": replace(_TROT, force=(10.0, 10.0, 15.0),
+                    ori_gain=tuple(_ORI_SCALE * g for g in (0.2, 0.5, 0.4))),
     "bound": _BOUND, "air_bound": _BOUND, "gallop": _BOUND,
 }
 

@@ -8,9 +8,9 @@ world frame, one per foot (FL, FR, HL, HR); tau (12,) joint torques.
 ID is MuJoCo's inverse dynamics (mass matrix with rotor armature, bias forces, joint
 damping) on a copy of the model with contacts disabled, so only the planned forces
 act. The plan (Plan) is piecewise on the knot grid of the MPC: q, v at knots, a and f
-constant per interval, and it is read at any time t consistently with the kinematic
-OCP's Euler integration (q(t) = q_k (+) v_k (t - t_k), v(t) = v_k + a_k (t - t_k)),
-which is the linear interpolation to 1 ms of eq. 3.
+constant per interval, read at any time t by linear interpolation between knots
+(q(t) = q_k (+) s difference(q_k, q_{k+1}), v(t) = v_k + a_k (t - t_k), s the
+fraction of the interval): the 1 ms interpolation of eq. 3.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def plan_at(plan: Plan, t):
     n = plan.a.shape[0]
     k = jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, n - 1)
     tau = t - plan.t[k]
-    q = K.integrate(plan.q[k], plan.v[k], tau)
+    frac = tau / jnp.maximum(plan.t[k + 1] - plan.t[k], 1e-9)
+    q = K.integrate(plan.q[k], K.difference(plan.q[k], plan.q[k + 1]), frac)
     v = plan.v[k] + plan.a[k] * tau
     return q, v, plan.a[k], plan.f[k], plan.contact[k]
 

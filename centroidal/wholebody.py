@@ -2,8 +2,12 @@
 
 Notation: T = gait.n_kinematic_knots intervals on the centroidal knot grid (the first
 T intervals of the centroidal plan); state x = [q (19), v (18)] (37,), tangent (36,);
-control u = generalised acceleration a (18,). Dynamics (explicit Euler on SE(3)):
-    q_{k+1} = q_k (+) v_k dt_k,   v_{k+1} = v_k + a_k dt_k.
+control u = generalised acceleration a (18,). Dynamics (semi-implicit Euler on SE(3),
+as Crocoddyl's Euler action models):
+    v_{k+1} = v_k + a_k dt_k,   q_{k+1} = q_k (+) v_{k+1} dt_k.
+(With explicit Euler, q_{k+1} = q_k (+) v_k dt_k, knot k+1's configuration does not
+depend on a_k: a foot lifting off at knot k could not leave the ground before knot
+k+2, 0.1 s late; in closed loop the swing feet dragged along the floor.)
 Residuals (weights named in KinematicWeights, starting from the public trot values):
     CoM - c_plan, [CoM velocity, h] - plan (centroidal tracking),
     feet - planned feet (stance: footholds, swing: swing trajectories),
@@ -11,16 +15,15 @@ Residuals (weights named in KinematicWeights, starting from the public trot valu
     control: a.
 Solved by Gauss-Newton iLQR (ilqr.py) from the current measured state.
 
-Status (first version, not yet used by an MPC loop or tested): on a trot plan from
-standing (0.5 m/s, 5 knots) iLQR converges in 4 iterations, stance feet held to 3 mm,
-swing feet 20-50 mm off their trajectories mid-swing; 33-37 ms per solve on 2 CPU
-cores, but about 70 s to compile cold (residual Jacobians by jacfwd through MJX
-kinematics; 100 s before running and terminal knots shared one linearisation), which
-must come down before it goes into tests (cold compiles of single pieces on 2 cores:
-feet Jacobian 4.8 s, Jacobian of the centroidal state 11 s). Deviation from the
-public weights: joint acceleration 1 -> 0.01 and joint velocity 0.5 -> 0.05 (with 1
-the joint accelerations that moving the body needs cost more than 4 cm of stance-foot
-slip).
+Kinematics by TreeFK (kinematics.py): about 19 s to compile cold and 10 ms per solve
+on 2 CPU cores (through mjx.kinematics it was 70 s and 35 ms).
+Deviation from the public weights: joint acceleration 1 -> 1e-3 and joint velocity
+0.5 -> 0.01. With knots 0.05 s apart, lifting a swing foot 2-3 cm within one interval
+takes joint accelerations near 100 rad/s^2; at weight 1 (or 0.01) that costs more than
+the foot tracking, the planned swing feet stayed within 1 cm of the floor and in
+closed loop the hind feet dragged (measured friction force about 1 N through most of
+each swing, and the trot ran at 0.34 m/s instead of 0.5). At 1e-4 the plans become
+jerky and the closed-loop trot fell after 1.6 s.
 """
 
 from __future__ import annotations
@@ -44,10 +47,10 @@ class KinematicWeights:
     joints: float = 1.0
     base_lin_vel: Vec3 = (0.0, 0.0, 0.0)
     base_ang_vel: Vec3 = (100.0, 100.0, 100.0)
-    joint_vel: float = 0.05
+    joint_vel: float = 0.01
     acc_base_lin: Vec3 = (0.0, 0.0, 1000.0)
     acc_base_ang: Vec3 = (500.0, 500.0, 500.0)
-    acc_joints: float = 0.01
+    acc_joints: float = 1e-3
     foot: float = 1e4
     com: float = 0.0
     momentum: float = 500.0
@@ -87,7 +90,8 @@ def make_problem(kin: K.Kinematics, w: KinematicWeights) -> ilqr.ILQRProblem:
 
     def dynamics(x, a, k, p: KinematicRefs):
         dt = p.dt[k]
-        return jnp.concatenate([K.integrate(x[:19], x[19:] * dt), x[19:] + a * dt])
+        v1 = x[19:] + a * dt
+        return jnp.concatenate([K.integrate(x[:19], v1 * dt), v1])
 
     def state_res(x, k, p: KinematicRefs):
         q, v = x[:19], x[19:]

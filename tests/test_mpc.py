@@ -1,0 +1,88 @@
+"""The NMPC expert in closed loop (short horizons: CI runs this on 2 CPU cores)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from centroidal import ilqr
+from centroidal import mpc as MPC
+
+N_REPLANS = 6  # 0.3 s
+
+
+@pytest.fixture(scope="module")
+def trot(env):
+    expert = MPC.Expert(env, "trot")
+    rng = np.random.default_rng(0)
+    q = np.stack([env.q0] * 2).astype(np.float32)
+    q[:, 7:] += rng.uniform(-0.05, 0.05, size=(2, 12)).astype(np.float32)
+    states = jax.vmap(lambda k, q: env.reset(k, q=q))(jax.random.split(jax.random.PRNGKey(0), 2),
+                                                     jnp.asarray(q))
+    cmd = jnp.array([[0.3, 0.0, 0.0], [0.2, 0.0, 0.1]])
+    init = jax.jit(jax.vmap(expert.init))
+    roll = jax.jit(jax.vmap(lambda s, m, c: expert.rollout(s, m, c, N_REPLANS, 10)))
+    mpc = init(states, cmd)
+    out = roll(states, mpc, cmd)
+    return dict(env=env, expert=expert, states=states, cmd=cmd, init=init, roll=roll,
+                mpc=mpc, out=out)
+
+
+def test_short_closed_loop_trot_runs_and_moves_forward(trot):
+    state, mpc, traj = trot["out"]
+    assert traj.q.shape == (2, N_REPLANS * 5, 19) and traj.plan_f.shape == (2, N_REPLANS, 4, 3)
+    assert not np.asarray(traj.failed).any()
+    assert np.isfinite(np.asarray(traj.q)).all()
+    z = np.asarray(traj.q[:, :, 2])
+    assert (z > 0.18).all() and (z < 0.3).all()
+    assert (np.asarray(state.data.qpos[:, 0]) > 0.02).all()  # it walked forward
+    assert np.abs(np.asarray(traj.tau)).max() <= trot["env"].torque_limit + 1e-6
+    assert np.asarray(traj.admm_converged).all()
+    assert (np.asarray(traj.ilqr_iters) <= trot["expert"].config.ilqr.max_iters).all()
+    # the planned forces of the trot: stance feet carry the weight, swing feet none
+    f, c = np.asarray(traj.plan_f), np.asarray(traj.plan_contact)
+    assert np.all(f[c == 0] == 0)
+    np.testing.assert_allclose(f[..., 2].sum(-1).mean(), trot["env"].mass * 9.81, rtol=0.2)
+
+
+def test_batched_equals_looped_and_no_recompile(trot):
+    expert, env = trot["expert"], trot["env"]
+    one = jax.tree.map(lambda a: a[1], trot["states"])
+    cmd = trot["cmd"][1]
+    mpc = jax.jit(expert.init)(one, cmd)
+    np.testing.assert_allclose(mpc.plan.q, trot["mpc"].plan.q[1], atol=1e-4)
+    _, _, traj = jax.jit(lambda s, m, c: expert.rollout(s, m, c, N_REPLANS, 10))(one, mpc, cmd)
+    np.testing.assert_allclose(traj.q, trot["out"][2].q[1], atol=2e-3)
+    # a second call with other values reuses the compiled rollout
+    trot["roll"](trot["states"], trot["mpc"], trot["cmd"] * 0.5)
+    assert trot["roll"]._cache_size() == 1 and trot["init"]._cache_size() == 1
+    del env
+
+
+def test_kinematic_ilqr_cost_never_increases(trot):
+    expert = trot["expert"]
+    one = jax.tree.map(lambda a: a[0], trot["states"])
+    q, v, cmd = one.data.qpos, one.data.qvel, trot["cmd"][0]
+
+    def solve(q, v):
+        from centroidal import admm
+
+        plan, problem = expert._problem(one.t, q, v, cmd)
+        sol = admm.replan(problem, expert.ccfg)
+        ks, _ = expert._kinematic(plan, problem, sol, q, v, jnp.zeros((expert.n_kin, 18)))
+        return ks
+
+    ks = jax.jit(solve)(q, v)
+    costs = np.asarray(ks.costs)[: int(ks.iters) + 1]
+    assert np.isfinite(costs).all() and len(costs) >= 2
+    assert np.all(np.diff(costs) <= 1e-6 * costs[0])
+    assert costs[-1] < 0.5 * costs[0]
+
+
+def test_bad_inputs_raise_clear_errors(env):
+    with pytest.raises(ValueError, match="unknown gait"):
+        MPC.Expert(env, "hop")
+    with pytest.raises(ValueError, match="delay_ms"):
+        MPC.Expert(env, MPC.ExpertConfig(delay_ms=50))
+    with pytest.raises(ValueError, match="max_iters"):
+        MPC.Expert(env, MPC.ExpertConfig(ilqr=ilqr.ILQRConfig(max_iters=0)))
