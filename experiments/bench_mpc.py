@@ -16,6 +16,7 @@ replans_per_s, latency_ms, realtime_factor, compile_s, rollout_compile_s, ...}.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -30,6 +31,8 @@ def parse() -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="*", default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seconds", type=float, default=1.0, help="rollout length for the RTF")
+    p.add_argument("--ilqr-iters", type=int, default=None,
+                   help="override the kinematic iLQR's maximum iterations")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
@@ -58,7 +61,11 @@ def main() -> None:
           f"{'compile s':>9} {'roll. compile s':>15} {'failed':>6}")
     rows = []
     for name in args.gaits:
-        expert = MPC.Expert(env, name)
+        cfg = MPC.ExpertConfig(gait=name)
+        if args.ilqr_iters:
+            cfg = dataclasses.replace(cfg, ilqr=dataclasses.replace(cfg.ilqr,
+                                                                    max_iters=args.ilqr_iters))
+        expert = MPC.Expert(env, cfg)
         for b in batches:
             n_use = n_dev if b % n_dev == 0 else 1
             mesh = parallel.batch_mesh(jax.local_devices()[:n_use])
@@ -98,7 +105,7 @@ def main() -> None:
                    "rollout_s": round(n_roll * 0.05, 3), "failed_fraction": failed,
                    "admm_iters_mean": round(float(np.asarray(out.admm_iters).mean()), 2),
                    "ilqr_iters_mean": round(float(np.asarray(out.ilqr_iters).mean()), 2),
-                   "n_devices": n_use}
+                   "ilqr_max_iters": cfg.ilqr.max_iters, "n_devices": n_use}
             rows.append(row)
             print(f"{name:>6} {b:>6} {b / t:>10,.0f} {1e3 * t:>10.2f} {rtf:>8.2f} "
                   f"{compile_s:>9.1f} {roll_compile:>15.1f} {failed:>6.2f}", flush=True)
