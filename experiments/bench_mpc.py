@@ -31,8 +31,8 @@ def parse() -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="*", default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seconds", type=float, default=1.0, help="rollout length for the RTF")
-    p.add_argument("--ilqr-iters", type=int, default=None,
-                   help="override the kinematic iLQR's maximum iterations")
+    p.add_argument("--ilqr-iters", type=int, nargs="*", default=[None],
+                   help="kinematic iLQR maximum iterations to compare (default: the config's)")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
@@ -57,14 +57,13 @@ def main() -> None:
     env = SoloEnv()
     n_roll = max(1, int(round(args.seconds / 0.05)))
     print(f"device: {dev} x{n_dev}, jax {jax.__version__}")
-    print(f"{'gait':>6} {'batch':>6} {'replans/s':>10} {'latency ms':>10} {'RTF':>8} "
-          f"{'compile s':>9} {'roll. compile s':>15} {'failed':>6}")
+    print(f"{'gait':>6} {'iLQR it':>7} {'batch':>6} {'replans/s':>10} {'latency ms':>10} "
+          f"{'RTF':>8} {'compile s':>9} {'roll. compile s':>15} {'failed':>6}")
     rows = []
-    for name in args.gaits:
+    for name, iters in [(g, i) for g in args.gaits for i in args.ilqr_iters]:
         cfg = MPC.ExpertConfig(gait=name)
-        if args.ilqr_iters:
-            cfg = dataclasses.replace(cfg, ilqr=dataclasses.replace(cfg.ilqr,
-                                                                    max_iters=args.ilqr_iters))
+        if iters:
+            cfg = dataclasses.replace(cfg, ilqr=dataclasses.replace(cfg.ilqr, max_iters=iters))
         expert = MPC.Expert(env, cfg)
         for b in batches:
             n_use = n_dev if b % n_dev == 0 else 1
@@ -107,8 +106,8 @@ def main() -> None:
                    "ilqr_iters_mean": round(float(np.asarray(out.ilqr_iters).mean()), 2),
                    "ilqr_max_iters": cfg.ilqr.max_iters, "n_devices": n_use}
             rows.append(row)
-            print(f"{name:>6} {b:>6} {b / t:>10,.0f} {1e3 * t:>10.2f} {rtf:>8.2f} "
-                  f"{compile_s:>9.1f} {roll_compile:>15.1f} {failed:>6.2f}", flush=True)
+            print(f"{name:>6} {cfg.ilqr.max_iters:>7} {b:>6} {b / t:>10,.0f} {1e3 * t:>10.2f} "
+                  f"{rtf:>8.2f} {compile_s:>9.1f} {roll_compile:>15.1f} {failed:>6.2f}", flush=True)
     if not args.no_write:
         print("wrote", write_results("bench_mpc", rows))
 
