@@ -205,5 +205,4 @@ class Kinematics:
 
 
 __all__ = ["Kinematics", "TreeFK", "integrate", "difference", "quat_conj", "quat_exp",
-           "quat_log",
-           "quat_mul"]
+           "quat_log", "quat_mul"]

@@ -30,7 +30,7 @@ from centroidal import wholebody as W
 from centroidal.contact_plan import contact_plan
 from centroidal.gaits import KNOT_DT, get_gait
 from mjx_solo import pytree
-from mjx_solo.env import EnvState, SoloEnv
+from mjx_solo.env import EnvState, SoloEnv, quat_yaw
 from mjx_solo.validate import check_array
 
 
@@ -74,11 +74,6 @@ class Trajectory:
     ilqr_converged: jnp.ndarray  # (R,)
 
 
-def _yaw(quat):
-    w, x, y, z = quat
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 class Expert:
     """Static part of the expert for one gait: models, configs, compiled-in weights."""
 
@@ -107,7 +102,7 @@ class Expert:
 
     # ------------------------------------------------------------------ replan
     def _problem(self, t, q, v, command):
-        plan = contact_plan(self.gait, t, q[:2], _yaw(q[3:7]), v[:2], self.kin.feet_pos(q),
+        plan = contact_plan(self.gait, t, q[:2], quat_yaw(q[3:7]), v[:2], self.kin.feet_pos(q),
                             command)
         x0 = self.kin.centroidal_state(q, v)
         return plan, ocp.build_problem(self.gait, self.ccfg, plan, x0, q[3:7], command,
@@ -127,29 +122,27 @@ class Expert:
                        f=sol.f[:n] * self.env.mass, contact=plan.contact[:n])
         return ks, new
 
-    def init(self, state: EnvState, command) -> MPCState:
-        """Cold solve at the state's time and measured (ground-truth) state."""
-        command = check_array("command", command, (3,))
+    def _solve(self, state: EnvState, command, previous: admm.Solution | None,
+               u_init) -> MPCState:
+        """Both OCPs from the state's time and measured (ground-truth) state."""
         q, v = state.data.qpos, state.data.qvel
         plan, problem = self._problem(state.t, q, v, command)
-        sol = admm.replan(problem, self.ccfg, None)
-        ks, new = self._kinematic(plan, problem, sol, q, v, jnp.zeros((self.n_kin, 18)))
+        sol = admm.replan(problem, self.ccfg, previous)
+        ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
         return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
                         admm_converged=sol.converged, ilqr_iters=ks.iters,
                         ilqr_converged=ks.converged)
 
+    def init(self, state: EnvState, command) -> MPCState:
+        """Cold solve at the state's time and measured (ground-truth) state."""
+        command = check_array("command", command, (3,))
+        return self._solve(state, command, None, jnp.zeros((self.n_kin, 18)))
+
     def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
         """Warm-started replan at the state's time; returns the new MPC state (whose
         plan is the new one) and the plan that ran before it (for the solve delay)."""
-        q, v = state.data.qpos, state.data.qvel
-        plan, problem = self._problem(state.t, q, v, command)
-        sol = admm.replan(problem, self.ccfg, mpc.centroidal)
         u_init = jnp.concatenate([mpc.u[1:], mpc.u[-1:]])
-        ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
-        out = MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
-                       admm_converged=sol.converged, ilqr_iters=ks.iters,
-                       ilqr_converged=ks.converged)
-        return out, mpc.plan
+        return self._solve(state, command, mpc.centroidal, u_init), mpc.plan
 
     # ----------------------------------------------------------------- control
     def torque(self, plan: wbc.Plan, state: EnvState):
@@ -170,7 +163,8 @@ class Expert:
 
         def ms_step(carry, i):
             s, plan_old, plan_new, failed = carry
-            plan = jax.tree.map(lambda a, b: jnp.where(i < delay, a, b), plan_old, plan_new)
+            plan = plan_new if delay == 0 else jax.tree.map(
+                lambda a, b: jnp.where(i < delay, a, b), plan_old, plan_new)
             tau = self.torque(plan, s)
             s = env.step(s, tau)
             failed = failed | env.failure(s)
@@ -205,7 +199,7 @@ def summary(traj: Trajectory, command, t_from: float = 0.0) -> dict:
     t = np.asarray(traj.t)
     sel = t >= t_from - 1e-9
     q, v = np.asarray(traj.q)[sel], np.asarray(traj.v)[sel]
-    yaw = np.asarray(jax.vmap(_yaw)(jnp.asarray(q[:, 3:7])))
+    yaw = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(q[:, 3:7])))
     v_fwd = np.cos(yaw) * v[:, 0] + np.sin(yaw) * v[:, 1]
     return dict(survived=not bool(np.asarray(traj.failed)[-1]),
                 v_forward=float(v_fwd.mean()),

@@ -70,6 +70,12 @@ def pd_torque(q_des, v_des, q, v, kp, kd):
     return kp * (q_des - q) + kd * (v_des - v)
 
 
+def quat_yaw(q: jax.Array) -> jax.Array:
+    """() heading angle (rotation about world z) of a (4,) wxyz unit quaternion."""
+    w, x, y, z = q
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 def quat_to_mat(q: jax.Array) -> jax.Array:
     """(4,) wxyz unit quaternion -> (3, 3) rotation matrix."""
     w, x, y, z = q
@@ -177,8 +183,7 @@ class SoloEnv:
         """
         d = state.data
         quat = d.qpos[3:7]
-        w, x, y, z = quat
-        yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        yaw = quat_yaw(quat)
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         rel = self.foot_positions(state)[:, :2] - d.qpos[None, 0:2]
         rel_h = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
