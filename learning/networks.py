@@ -9,7 +9,7 @@ Notation:
     estimator  : [meas history, phase] (H nm + 1)    -> 2 x 256 -> state (ns)
     end_to_end : [meas history, phase] (H nm + 1)    -> 2 x 256 -> latent (ns, linear)
                  -> [latent, phase] (ns + 1)          -> 3 x 256 -> action (na)
-Every hidden layer is Dense -> BatchNorm -> ReLU (the paper: "all the layers are batch
+Every hidden layer is Dense (no bias) -> BatchNorm -> ReLU (the paper: "all the layers are batch
 normalized"); the output layer is a plain Dense. Inputs and outputs are normalized
 (learning.normalize); `Predictor` wraps a trained network with both normalizers.
 """
@@ -40,7 +40,9 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x, train: bool = False):
         for i, width in enumerate(self.hidden):
-            x = nn.Dense(width, name=f"dense_{i}")(x)
+            # no bias: BatchNorm removes it (its gradient is zero, and Adam would turn
+            # the round-off in it into lr-sized random steps); BatchNorm's shift replaces it
+            x = nn.Dense(width, use_bias=False, name=f"dense_{i}")(x)
             x = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum,
                              name=f"bn_{i}")(x)
             x = nn.relu(x)

@@ -22,7 +22,7 @@ def test_paper_sizes():
     assert _widths(v["params"]) == [(44, 256), (256, 256), (256, 256), (256, 12)]
     assert sorted(v["batch_stats"]) == ["bn_0", "bn_1", "bn_2"]
     assert v["params"]["bn_1"]["scale"].shape == (256,)
-    assert N.num_params(net, d_in) == (44 * 256 + 256 + 2 * (256 * 256 + 256) + 256 * 12 + 12
+    assert N.num_params(net, d_in) == (44 * 256 + 2 * 256 * 256 + 256 * 12 + 12
                                        + 3 * 2 * 256)
 
     net, d_in, d_out = N.make_network("estimator", n_hist=10)
