@@ -1,0 +1,380 @@
+"""Supervised training (behaviour cloning, section 3 and 4): L1 loss on normalized
+targets, Adam, batch 64, 500 epochs, several seeds at once.
+
+Notation:
+    K rollouts of T steps (schema); train/test split BY ROLLOUT (split_rollouts)
+    N = K_train T training samples, M = K_test T test samples, B batch size,
+    nb = N // B minibatches per epoch (the last incomplete one is dropped)
+    S seeds trained at once: every array of the training state has a leading (S,) axis
+    x (.., d_in) inputs, y (.., d_out) targets, both normalized by the training split's
+    Normalizers (networks.py gives d_in, d_out for each network)
+One epoch = one jitted lax.scan over the nb minibatches (shuffled with a key derived from
+(seed, epoch)), vmapped over the S seeds, followed by the test loss (eval mode, L1 on
+normalized targets). Checkpoints (orbax) every `checkpoint_every` epochs in
+out_dir/ckpt with config.json, normalizers.json and curves.json beside them; running
+again with the same out_dir resumes at the next epoch and gives the same parameters.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import struct
+from tqdm import tqdm
+
+from learning import actions, networks, schema
+from learning.normalize import Normalizer
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Resolved training configuration (written as config.json beside checkpoints).
+    lr: the paper gives none; 1e-3 is Adam's usual default. test_fraction: not in the
+    paper either. seed sets init and shuffling; split_seed the train/test split."""
+
+    network: str = "policy"  # "policy" | "estimator" | "end_to_end"
+    action_space: str = "pd"  # "torque" | "structured" | "pd" (unused by the estimator)
+    batch_size: int = 64
+    epochs: int = 500
+    lr: float = 1e-3
+    seed: int = 0
+    split_seed: int = 0
+    test_fraction: float = 0.1
+    n_hist: int = 10
+    policy_hidden: tuple[int, ...] = networks.POLICY_HIDDEN
+    estimator_hidden: tuple[int, ...] = networks.ESTIMATOR_HIDDEN
+    checkpoint_every: int = 10
+    eval_chunk: int = 4096
+
+    def __post_init__(self):
+        networks.make_network(self.network, self.action_space, self.n_hist)  # names
+        for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.test_fraction < 1 or not self.lr > 0:
+            raise ValueError(f"need 0 < test_fraction < 1 and lr > 0, got "
+                             f"{self.test_fraction}, {self.lr}")
+        object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
+        object.__setattr__(self, "estimator_hidden", tuple(self.estimator_hidden))
+
+    def network_module(self):
+        """(module, d_in, d_out) of networks.make_network."""
+        return networks.make_network(self.network, self.action_space, self.n_hist,
+                                     self.policy_hidden, self.estimator_hidden)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> TrainConfig:
+        return cls(**d)
+
+
+def split_rollouts(n_rollouts: int, test_fraction: float, seed: int):
+    """Deterministic split of rollout indices: (train_idx, test_idx), sorted int arrays,
+    disjoint, covering range(n_rollouts); at least one rollout in each."""
+    if n_rollouts < 2:
+        raise ValueError(f"need at least 2 rollouts to split train/test, got {n_rollouts}")
+    n_test = min(max(1, round(test_fraction * n_rollouts)), n_rollouts - 1)
+    perm = np.random.default_rng(seed).permutation(n_rollouts)
+    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+
+def inputs_targets(config: TrainConfig, arrays: dict):
+    """Raw network inputs and targets of a schema dataset: x (K, T, d_in), y (K, T, d_out).
+    policy: [state, phase] -> action; estimator: [meas history, phase] -> state;
+    end_to_end: [meas history, phase] -> action."""
+    schema.check_arrays(arrays)
+    phase = arrays["phase"][..., None]
+    if config.network == "policy":
+        x = np.concatenate([arrays["state"], phase], -1)
+    else:
+        x = np.concatenate([networks.measurement_history(arrays["meas"], config.n_hist),
+                            phase], -1)
+    y = arrays["state"] if config.network == "estimator" else \
+        actions.targets(arrays, config.action_space)
+    return x.astype(np.float32), np.asarray(y, np.float32)
+
+
+@struct.dataclass
+class Data:
+    """Normalized samples: x_train (N, d_in), y_train (N, d_out); the test split padded
+    to chunks: x_test (nc, C, d_in), y_test (nc, C, d_out), mask (nc, C)."""
+
+    x_train: jax.Array
+    y_train: jax.Array
+    x_test: jax.Array
+    y_test: jax.Array
+    mask: jax.Array
+
+
+def prepare(config: TrainConfig, arrays: dict, norms=None):
+    """(Data, in_norm, out_norm, train_idx, test_idx). The normalizers are fit on the
+    training rollouts only, unless given (norms=(in_norm, out_norm), as on resume)."""
+    x, y = inputs_targets(config, arrays)
+    tr, te = split_rollouts(x.shape[0], config.test_fraction, config.split_seed)
+    in_n, out_n = Normalizer.fit(x[tr]), Normalizer.fit(y[tr])
+    if norms is not None:  # resume: the saved ones, if this is the same data
+        for a, b in zip(norms, (in_n, out_n)):
+            if a.dim != b.dim or not (np.allclose(a.mean, b.mean, rtol=1e-5, atol=1e-6)
+                                      and np.allclose(a.std, b.std, rtol=1e-5, atol=1e-6)):
+                raise ValueError("the dataset differs from the one the checkpoint was "
+                                 "trained on (normalizers do not match)")
+        in_n, out_n = norms
+    f = lambda a, n: (a - np.asarray(n.mean)) / np.asarray(n.std)  # noqa: E731
+    xtr, ytr = f(x[tr], in_n).reshape(-1, x.shape[-1]), f(y[tr], out_n).reshape(-1, y.shape[-1])
+    if xtr.shape[0] < config.batch_size:
+        raise ValueError(f"{xtr.shape[0]} training samples < batch_size {config.batch_size}")
+    xte, yte = f(x[te], in_n).reshape(-1, x.shape[-1]), f(y[te], out_n).reshape(-1, y.shape[-1])
+    c = min(config.eval_chunk, xte.shape[0])
+    pad = -xte.shape[0] % c
+    chunk = lambda a: np.pad(a, ((0, pad), (0, 0))).reshape(-1, c, a.shape[-1])  # noqa: E731
+    mask = np.pad(np.ones(xte.shape[0], np.float32), (0, pad)).reshape(-1, c)
+    data = Data(*(jnp.asarray(a, jnp.float32) for a in (xtr, ytr, chunk(xte), chunk(yte), mask)))
+    return data, in_n, out_n, tr, te
+
+
+class TrainState(struct.PyTreeNode):
+    params: dict
+    batch_stats: dict
+    opt_state: optax.OptState
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(static: TrainConfig):
+    """Jitted (init, test_loss, epoch) for one static configuration (seeds and epochs
+    reset, so another seed or length reuses the compiled functions)."""
+    net, d_in, _ = static.network_module()
+    tx = optax.adam(static.lr)
+
+    def init(seed):
+        v = networks.init_variables(net, d_in, jax.random.split(jax.random.PRNGKey(seed))[0])
+        return TrainState(v["params"], v["batch_stats"], tx.init(v["params"]))
+
+    def test_loss(state, data):
+        def chunk(xym):
+            x, y, m = xym
+            pred = net.apply({"params": state.params, "batch_stats": state.batch_stats}, x)
+            return jnp.sum(jnp.abs(pred - y) * m[:, None])
+        total = jax.lax.map(chunk, (data.x_test, data.y_test, data.mask)).sum()
+        return total / (data.mask.sum() * data.y_test.shape[-1])
+
+    def step(data, state, idx):
+        def loss_fn(params):
+            pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
+                                  data.x_train[idx], train=True, mutable=["batch_stats"])
+            return jnp.mean(jnp.abs(pred - data.y_train[idx])), upd["batch_stats"]
+        (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        return TrainState(optax.apply_updates(state.params, updates), bs, opt_state), loss
+
+    def epoch(state, seed, epoch_index, data):
+        key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
+        n, b = data.x_train.shape[0], static.batch_size
+        batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
+        state, losses = jax.lax.scan(functools.partial(step, data), state, batches)
+        return state, losses.mean(), test_loss(state, data)
+
+    return (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(test_loss, in_axes=(0, None))),
+            jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None))))
+
+
+def _static(config: TrainConfig) -> TrainConfig:
+    return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1)
+
+
+@dataclass
+class TrainResult:
+    """variables: {"params", "batch_stats"} stacked over seeds (S, ...); curves: JSON
+    dict of per-epoch mean/per-seed train and test losses; epoch: epochs done."""
+
+    config: TrainConfig
+    seeds: tuple[int, ...]
+    variables: dict
+    in_norm: Normalizer
+    out_norm: Normalizer
+    curves: dict = field(default_factory=dict)
+    epoch: int = 0
+
+    def predictor(self, i: int = 0) -> networks.Predictor:
+        """Eval-mode network of the i-th seed in raw units (networks.Predictor)."""
+        v = jax.tree.map(lambda a: a[i], self.variables)
+        return networks.Predictor(self.config.network_module()[0], v, self.in_norm,
+                                  self.out_norm)
+
+
+# ------------------------------------------------------------------ checkpoints
+_RESUMABLE = ("epochs", "checkpoint_every")  # config fields a resumed run may change
+
+
+@dataclass
+class _Run:
+    dir: Path
+    config: TrainConfig
+    seeds: tuple[int, ...]
+    norms: tuple[Normalizer, Normalizer]
+    step: int | None  # latest saved epoch, None if no checkpoint yet
+
+
+def _manager(out_dir) -> ocp.CheckpointManager:
+    opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
+                                        enable_async_checkpointing=False)
+    return ocp.CheckpointManager(Path(out_dir).resolve() / "ckpt", options=opts)
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")  # atomic: write then rename
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def read_run(out_dir) -> _Run:
+    """Config, seeds, normalizers and latest step of a run directory."""
+    d = Path(out_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no such training run directory")
+    try:
+        meta = json.loads((d / "config.json").read_text())
+        norms = json.loads((d / "normalizers.json").read_text())
+        run = _Run(d, TrainConfig.from_json(meta["config"]), tuple(meta["seeds"]),
+                   (Normalizer.from_json(norms["in"]), Normalizer.from_json(norms["out"])), None)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{d}: not a training run directory (missing {e.filename})")
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{d}: corrupt config.json / normalizers.json: {e!r}") from e
+    steps = _manager(d).all_steps() if (d / "ckpt").is_dir() else []
+    run.step = max(steps) if steps else None
+    return run
+
+
+def _open_run(out_dir, config: TrainConfig, seeds) -> _Run | None:
+    """The resumable run in out_dir, or None to start afresh."""
+    d = Path(out_dir)
+    if not (d / "config.json").exists():
+        if (d / "ckpt").is_dir() and any((d / "ckpt").iterdir()):
+            raise ValueError(f"{d}: checkpoints without config.json (corrupt run directory)")
+        return None
+    run = read_run(d)
+    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}) for c in (run.config, config))
+    if a != b or run.seeds != tuple(seeds):
+        raise ValueError(f"{d} holds another run (config {run.config}, seeds {run.seeds}); "
+                         "use another out_dir")
+    return run if run.step is not None else None
+
+
+def _restore(run: _Run, template: TrainState):
+    args = ocp.args.Composite(state=ocp.args.StandardRestore(template),
+                              curves=ocp.args.JsonRestore())
+    try:
+        out = _manager(run.dir).restore(run.step, args=args)
+    except Exception as e:  # orbax raises several types for damaged files
+        raise ValueError(f"{run.dir}: corrupt checkpoint at epoch {run.step}: {e!r}") from e
+    curves = dict(out["curves"])
+    for k in ("epoch", "train_loss", "test_loss"):
+        curves[k] = curves[k][: run.step]
+    return out["state"], curves
+
+
+def _save(mngr, out_dir, epoch: int, state: TrainState, curves: dict) -> None:
+    mngr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             curves=ocp.args.JsonSave(curves)))
+    mngr.wait_until_finished()
+    _write_json(Path(out_dir) / "curves.json", curves)
+
+
+# ------------------------------------------------------------------ training
+def _shard(state, seeds_arr, data):
+    """Spread the seed axis over the devices when it divides evenly (data replicated);
+    on one device, or otherwise, leave everything where it is."""
+    devs = jax.devices()
+    if len(devs) == 1 or seeds_arr.shape[0] % len(devs):
+        return state, seeds_arr, data
+    mesh = jax.sharding.Mesh(np.array(devs), ("seed",))
+    by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return (jax.device_put(state, by_seed), jax.device_put(seeds_arr, by_seed),
+            jax.device_put(data, replicated))
+
+
+def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
+               stop_after: int | None = None, log_every: int = 10, verbose: bool = True
+               ) -> TrainResult:
+    """Train one network per seed (default (config.seed,)) on the same split, vmapped.
+
+    arrays: schema dataset dict. out_dir: checkpoints; an existing one with the same
+    config and seeds is resumed. stop_after: run at most this many epochs in this call
+    (to fit a time limit; run again to continue)."""
+    seeds = tuple(int(s) for s in (seeds if seeds is not None else (config.seed,)))
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"train_many needs one or more seeds >= 0, got {seeds}")
+    init, test_loss, epoch_fn = _compiled(_static(config))
+    seeds_arr = jnp.asarray(seeds, jnp.uint32)
+    run = _open_run(out_dir, config, seeds) if out_dir is not None else None
+    data, in_n, out_n, _, _ = prepare(config, arrays, run and run.norms)
+    state = init(seeds_arr)
+    start, curves = 0, {"epoch": [], "train_loss": [], "test_loss": []}
+    if run is not None:
+        state, curves = _restore(run, state)
+        start = run.step
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        _write_json(Path(out_dir) / "config.json", {"config": config.to_json(),
+                                                    "seeds": list(seeds)})
+        _write_json(Path(out_dir) / "normalizers.json", {"in": in_n.to_json(),
+                                                         "out": out_n.to_json()})
+        mngr = _manager(out_dir)
+    state, seeds_arr, data = _shard(state, seeds_arr, data)
+    if "init_test_loss" not in curves:
+        curves["init_test_loss"] = np.asarray(test_loss(state, data)).tolist()
+    end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
+    for e in range(start, end):
+        state, tr, te = epoch_fn(state, seeds_arr, e, data)
+        if e == start:  # the first epoch compiles; rate and ETA count from here
+            t0 = time.perf_counter()
+        curves["epoch"].append(e + 1)
+        curves["train_loss"].append(np.asarray(tr).tolist())
+        curves["test_loss"].append(np.asarray(te).tolist())
+        done = e + 1 - start
+        if verbose and (done % log_every == 0 or e + 1 == end):
+            rate = (done - 1) / max(time.perf_counter() - t0, 1e-9) if done > 1 else 0.0
+            eta = tqdm.format_interval((config.epochs - e - 1) / rate) if rate else "?"
+            tqdm.write(f"epoch {e + 1}/{config.epochs} train {np.mean(tr):.4f} test "
+                       f"{np.mean(te):.4f} (mean of {len(seeds)} seeds) {rate:.2f} epoch/s "
+                       f"ETA {eta}")
+        if out_dir is not None and ((e + 1) % config.checkpoint_every == 0 or e + 1 == end):
+            _save(mngr, out_dir, e + 1, state, curves)
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    return TrainResult(config, seeds, variables, in_n, out_n, curves, end)
+
+
+def train(config: TrainConfig, arrays: dict, out_dir=None, **kw) -> TrainResult:
+    """One network for config.seed (train_many with one seed)."""
+    return train_many(config, arrays, (config.seed,), out_dir, **kw)
+
+
+def load(out_dir) -> TrainResult:
+    """The latest checkpoint of a training run directory (FileNotFoundError if there is
+    none, ValueError if it is corrupt)."""
+    run = read_run(out_dir)
+    if run.step is None:
+        raise FileNotFoundError(f"{out_dir}: no checkpoint saved yet")
+    init = _compiled(_static(run.config))[0]
+    state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
+
+
+def save_curves(result: TrainResult, path) -> None:
+    """Write the loss curves (per epoch train and test, per seed) as JSON."""
+    Path(path).write_text(json.dumps({"config": result.config.to_json(),
+                                      "seeds": list(result.seeds), **result.curves}))

@@ -1,0 +1,189 @@
+"""Supervised training: rollout split, loss reduction, vmapped seeds, checkpoints."""
+
+import json
+import shutil
+from dataclasses import replace
+
+import jax
+import numpy as np
+import pytest
+
+from learning import networks, schema
+from learning import train as T
+
+TINY = T.TrainConfig(policy_hidden=(32, 32, 32), estimator_hidden=(32, 32), batch_size=32,
+                     lr=1e-2, epochs=30, n_hist=3)
+
+
+def synthetic(k=20, t=50, seed=0):
+    """Schema dataset whose pd_target is a smooth nonlinear function of [state, phase]."""
+    rng = np.random.default_rng(seed)
+    tt = np.linspace(0.0, 1.0, t)[None, :, None]
+    a = {f: rng.standard_normal((k, t, *sh)).astype(np.float32)
+         for f, sh in schema.STEP_FIELDS.items()}
+    freq, shift = rng.uniform(1, 4, (k, 1, 43)), rng.uniform(0, 2 * np.pi, (k, 1, 43))
+    a["state"] = np.sin(2 * np.pi * freq * tt + shift).astype(np.float32)
+    a["phase"] = np.broadcast_to(np.mod(3 * tt[..., 0], 1.0), (k, t)).astype(np.float32)
+    x = np.concatenate([a["state"], a["phase"][..., None]], -1)
+    w = rng.standard_normal((44, 12)) / np.sqrt(44)
+    a["pd_target"] = (0.5 * np.tanh(1.5 * x @ w) + 0.3).astype(np.float32)
+    a["rollout_id"], a["t0"] = np.arange(k, dtype=np.int64), np.zeros(k, np.float32)
+    return a
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic()
+
+
+def _max_diff(a, b):
+    return max(jax.tree.leaves(jax.tree.map(
+        lambda x, y: float(np.abs(np.asarray(x) - np.asarray(y)).max()), a, b)))
+
+
+def test_split_by_rollout_no_leak(data):
+    tr, te = T.split_rollouts(20, 0.1, seed=3)
+    assert len(te) == 2 and len(tr) == 18
+    assert not set(tr) & set(te) and sorted([*tr, *te]) == list(range(20))
+    np.testing.assert_array_equal(T.split_rollouts(20, 0.1, 3)[1], te)  # deterministic
+    assert any(not np.array_equal(T.split_rollouts(20, 0.1, s)[1], te) for s in range(4, 9))
+    cfg = replace(TINY, split_seed=3)
+    d, in_n, out_n, tr2, te2 = T.prepare(cfg, data)
+    np.testing.assert_array_equal(tr2, tr)
+    np.testing.assert_array_equal(te2, te)
+    x, y = T.inputs_targets(cfg, data)
+    # the test samples are exactly the test rollouts' steps; normalizers see train only
+    xte = np.asarray(d.x_test).reshape(-1, 44)[np.asarray(d.mask).reshape(-1) > 0]
+    np.testing.assert_allclose(in_n.invert(xte), x[te].reshape(-1, 44), rtol=1e-5, atol=1e-5)
+    assert d.x_train.shape == (18 * 50, 44) and d.y_train.shape == (18 * 50, 12)
+    np.testing.assert_allclose(out_n.mean, y[tr].reshape(-1, 12).mean(0), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="2 rollouts"):
+        T.split_rollouts(1, 0.1, 0)
+
+
+def test_training_drives_test_loss_down(data):
+    r = T.train_many(TINY, data, seeds=(0, 1, 2), verbose=False)
+    init, final = np.mean(r.curves["init_test_loss"]), np.mean(r.curves["test_loss"][-1])
+    assert len(r.curves["test_loss"]) == 30 and len(r.curves["train_loss"][0]) == 3
+    assert init > 0.7 and final < 0.4 * init, (init, final)
+    # the Predictor in raw units reproduces the logged (normalized) test loss
+    x, y = T.inputs_targets(TINY, data)
+    te = T.split_rollouts(20, TINY.test_fraction, TINY.split_seed)[1]
+    pred = jax.jit(networks.apply)(r.predictor(1), x[te].reshape(-1, 44))
+    l1 = np.abs(r.out_norm.apply(pred) - r.out_norm.apply(y[te].reshape(-1, 12))).mean()
+    np.testing.assert_allclose(l1, r.curves["test_loss"][-1][1], rtol=1e-4)
+    assert jax.jit(networks.apply)(r.predictor(1), x[te][0, 0]).shape == (12,)
+    # no recompile for another seed or length
+    epoch_fn = T._compiled(T._static(TINY))[2]
+    n = epoch_fn._cache_size()
+    T.train_many(replace(TINY, epochs=2), data, seeds=(5, 6, 7), verbose=False)
+    assert epoch_fn._cache_size() == n
+
+
+def test_vmapped_seeds_equal_seeds_alone(data):
+    """Each seed's network is independent of the others trained beside it.
+
+    Two seeds over the two test devices run each seed's program as when alone: equal
+    bit for bit. Three seeds (not divisible: one device, batched over seeds) compile to
+    another program whose float32 rounding differs (about 1e-7 relative in the
+    gradients, which Adam's normalization turns into ~1e-5 per step on small
+    components and then grows), so there we check the seed axis is never mixed: seed 0
+    gives the same result whatever seeds are trained beside it, and the same init."""
+    cfg = replace(TINY, epochs=8)
+    pair = T.train_many(cfg, data, seeds=(0, 1), verbose=False)
+    for i in (0, 1):
+        alone = T.train(replace(cfg, seed=i), data, verbose=False)
+        assert _max_diff(jax.tree.map(lambda a: a[i], pair.variables),
+                         jax.tree.map(lambda a: a[0], alone.variables)) == 0.0
+        assert alone.curves["test_loss"][-1][0] == pair.curves["test_loss"][-1][i]
+    three = T.train_many(cfg, data, seeds=(0, 1, 2), verbose=False)
+    other = T.train_many(cfg, data, seeds=(0, 5, 9), verbose=False)
+    assert _max_diff(jax.tree.map(lambda a: a[0], three.variables),
+                     jax.tree.map(lambda a: a[0], other.variables)) == 0.0
+    assert _max_diff(jax.tree.map(lambda a: a[1], three.variables),
+                     jax.tree.map(lambda a: a[1], other.variables)) > 1e-2
+    np.testing.assert_allclose(three.curves["init_test_loss"][:2],
+                               pair.curves["init_test_loss"], rtol=1e-6)
+
+
+def test_checkpoint_resume_equals_uninterrupted(data, tmp_path):
+    cfg = replace(TINY, epochs=6, checkpoint_every=2)
+    full = T.train_many(cfg, data, seeds=(0, 1), verbose=False)
+    out = tmp_path / "run"
+    part = T.train_many(cfg, data, seeds=(0, 1), out_dir=out, stop_after=3, verbose=False)
+    assert part.epoch == 3 and T.load(out).epoch == 3
+    resumed = T.train_many(cfg, data, seeds=(0, 1), out_dir=out, verbose=False)
+    assert resumed.epoch == 6 and resumed.curves["epoch"] == [1, 2, 3, 4, 5, 6]
+    assert _max_diff(resumed.variables, full.variables) == 0.0
+    assert resumed.curves["test_loss"] == full.curves["test_loss"]
+    loaded = T.load(out)
+    assert loaded.config == cfg and loaded.seeds == (0, 1) and loaded.epoch == 6
+    assert _max_diff(loaded.variables, full.variables) == 0.0
+    np.testing.assert_array_equal(loaded.in_norm.std, full.in_norm.std)
+    saved = json.loads((out / "curves.json").read_text())
+    assert saved["train_loss"] == full.curves["train_loss"]
+    assert T.TrainConfig.from_json(json.loads((out / "config.json").read_text())["config"]) == cfg
+    # a finished run: nothing more to do; a longer one continues
+    again = T.train_many(cfg, data, seeds=(0, 1), out_dir=out, verbose=False)
+    assert again.epoch == 6 and _max_diff(again.variables, full.variables) == 0.0
+    with pytest.raises(ValueError, match="another run"):
+        T.train_many(replace(cfg, lr=1e-3), data, seeds=(0, 1), out_dir=out, verbose=False)
+    with pytest.raises(ValueError, match="another run"):
+        T.train_many(cfg, data, seeds=(0,), out_dir=out, verbose=False)
+    other = synthetic(seed=1)
+    with pytest.raises(ValueError, match="dataset differs"):
+        T.train_many(cfg, other, seeds=(0, 1), out_dir=out, verbose=False)
+
+
+def test_bad_checkpoint_directories(data, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such training run"):
+        T.load(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        T.load(tmp_path / "empty")
+    out = tmp_path / "run"
+    T.train_many(replace(TINY, epochs=1), data, out_dir=out, verbose=False)
+    shutil.copytree(out, tmp_path / "run2")
+    (out / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt config.json"):
+        T.load(out)
+    with pytest.raises(ValueError, match="corrupt"):
+        T.train_many(replace(TINY, epochs=2), data, out_dir=out, verbose=False)
+    out2 = tmp_path / "run2"
+    for f in (out2 / "ckpt" / "1" / "state").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="corrupt checkpoint at epoch 1"):
+        T.load(out2)
+    (out2 / "config.json").unlink()
+    with pytest.raises(ValueError, match="checkpoints without config.json"):
+        T.train_many(TINY, data, out_dir=out2, verbose=False)
+
+
+def test_estimator_and_end_to_end(data):
+    for name, d_out in (("estimator", 43), ("end_to_end", 36)):
+        cfg = replace(TINY, network=name, action_space="structured", epochs=1)
+        x, y = T.inputs_targets(cfg, data)
+        assert x.shape == (20, 50, 3 * 30 + 1) and y.shape == (20, 50, d_out)
+        np.testing.assert_array_equal(x[:, :, -31:-1], data["meas"])  # current step last
+        r = T.train(cfg, data, verbose=False)
+        assert np.isfinite(r.curves["test_loss"][0]).all()
+        assert r.predictor()(x[0, 0]).shape == (d_out,)
+
+
+def test_bad_inputs(data):
+    with pytest.raises(ValueError, match="unknown network"):
+        T.TrainConfig(network="critic")
+    with pytest.raises(ValueError, match="unknown action space"):
+        T.TrainConfig(action_space="velocity")
+    with pytest.raises(ValueError, match="batch_size"):
+        T.TrainConfig(batch_size=0)
+    bad = dict(data, meas=data["meas"][..., :20])
+    with pytest.raises(ValueError, match="'meas' has shape"):
+        T.train(TINY, bad, verbose=False)
+    with pytest.raises(ValueError, match="missing fields"):
+        T.train(TINY, {k: v for k, v in data.items() if k != "tau"}, verbose=False)
+    with pytest.raises(ValueError, match="batch_size"):
+        T.train(replace(TINY, batch_size=2000), data, verbose=False)
+    with pytest.raises(ValueError, match="seeds"):
+        T.train_many(TINY, data, seeds=(), verbose=False)
