@@ -337,20 +337,24 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     if "init_test_loss" not in curves:
         curves["init_test_loss"] = np.asarray(test_loss(state, data)).tolist()
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
+    t_start = time.perf_counter()
     for e in range(start, end):
         state, tr, te = epoch_fn(state, seeds_arr, e, data)
-        if e == start:  # the first epoch compiles; rate and ETA count from here
-            t0 = time.perf_counter()
         curves["epoch"].append(e + 1)
-        curves["train_loss"].append(np.asarray(tr).tolist())
+        curves["train_loss"].append(np.asarray(tr).tolist())  # waits for the epoch
         curves["test_loss"].append(np.asarray(te).tolist())
+        if e == start:  # the first epoch compiles; rate and ETA count from its end
+            t0 = time.perf_counter()
         done = e + 1 - start
         if verbose and (done % log_every == 0 or e + 1 == end):
-            rate = (done - 1) / max(time.perf_counter() - t0, 1e-9) if done > 1 else 0.0
-            eta = tqdm.format_interval((config.epochs - e - 1) / rate) if rate else "?"
+            if done > 1:
+                rate = (done - 1) / max(time.perf_counter() - t0, 1e-9)
+                speed = (f"{rate:.3g} epoch/s ETA "
+                         f"{tqdm.format_interval((config.epochs - e - 1) / rate)}")
+            else:
+                speed = f"first epoch {t0 - t_start:.1f} s with compile"
             tqdm.write(f"epoch {e + 1}/{config.epochs} train {np.mean(tr):.4f} test "
-                       f"{np.mean(te):.4f} (mean of {len(seeds)} seeds) {rate:.2f} epoch/s "
-                       f"ETA {eta}")
+                       f"{np.mean(te):.4f} (mean of {len(seeds)} seeds) {speed}")
         if out_dir is not None and ((e + 1) % config.checkpoint_every == 0 or e + 1 == end):
             _save(mngr, out_dir, e + 1, state, curves)
     variables = {"params": state.params, "batch_stats": state.batch_stats}
