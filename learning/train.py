@@ -190,7 +190,7 @@ def _compiled(static: TrainConfig):
 
 
 def _static(config: TrainConfig) -> TrainConfig:
-    return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1)
+    return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1, eval_chunk=1)
 
 
 @dataclass
