@@ -54,6 +54,7 @@ class MPCState:
     admm_converged: jnp.ndarray
     ilqr_iters: jnp.ndarray
     ilqr_converged: jnp.ndarray
+    cold: jnp.ndarray  # () bool: the next replan starts cold (no warm start to use)
 
 
 @pytree.dataclass
@@ -72,6 +73,7 @@ class Trajectory:
     admm_converged: jnp.ndarray  # (R,)
     ilqr_iters: jnp.ndarray  # (R,)
     ilqr_converged: jnp.ndarray  # (R,)
+    records: object = ()  # what rollout's record returned, per 1 ms step (R * 50, ...)
 
 
 class Expert:
@@ -123,38 +125,65 @@ class Expert:
         return ks, new
 
     def _solve(self, state: EnvState, command, previous: admm.Solution | None,
-               u_init) -> MPCState:
-        """Both OCPs from the state's time and measured (ground-truth) state."""
+               u_init, cold=None) -> MPCState:
+        """Both OCPs from the state's time and measured (ground-truth) state; cold
+        (() bool, traced) selects the cold start over the warm start `previous`."""
         q, v = state.data.qpos, state.data.qvel
         plan, problem = self._problem(state.t, q, v, command)
-        sol = admm.replan(problem, self.ccfg, previous)
+        start = admm.cold_start(problem)
+        if previous is not None:
+            warm = admm.warm_start(problem, previous)
+            start = jax.tree.map(lambda c, w: jnp.where(cold, c, w), start, warm)
+            u_init = jnp.where(cold, 0.0, u_init)
+        sol = admm.solve(problem, self.ccfg, start)
         ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
         return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
                         admm_converged=sol.converged, ilqr_iters=ks.iters,
-                        ilqr_converged=ks.converged)
+                        ilqr_converged=ks.converged, cold=jnp.array(False))
 
     def init(self, state: EnvState, command) -> MPCState:
         """Cold solve at the state's time and measured (ground-truth) state."""
         command = check_array("command", command, (3,))
         return self._solve(state, command, None, jnp.zeros((self.n_kin, 18)))
 
+    def blank(self, state: EnvState, command) -> MPCState:
+        """An MPC state whose next replan (the first of a rollout) solves cold. Use it
+        instead of init when a rollout follows: one solver graph to compile, not two."""
+        shapes = jax.eval_shape(self.init, state, command)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        return zeros.replace(cold=jnp.array(True))
+
     def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
-        """Warm-started replan at the state's time; returns the new MPC state (whose
-        plan is the new one) and the plan that ran before it (for the solve delay)."""
+        """Warm-started replan at the state's time (cold if mpc.cold); returns the new
+        MPC state (whose plan is the new one) and the plan that ran before it (for the
+        solve delay)."""
         u_init = jnp.concatenate([mpc.u[1:], mpc.u[-1:]])
-        return self._solve(state, command, mpc.centroidal, u_init), mpc.plan
+        new = self._solve(state, command, mpc.centroidal, u_init, mpc.cold)
+        old = jax.tree.map(lambda n, o: jnp.where(mpc.cold, n, o), new.plan, mpc.plan)
+        return new, old
 
     # ----------------------------------------------------------------- control
+    def action(self, plan: wbc.Plan, state: EnvState):
+        """Eq. 3 from the plan at the state's time: (tau (12,) clipped, tau_ff (12,),
+        q_d (12,), v_d (12,)), i.e. the torque and the structured action."""
+        q_d, v_d, a_d, f, contact = wbc.plan_at(plan, state.t)
+        return self.ctl.torque_parts(q_d, v_d, a_d, f, state.data.qpos, state.data.qvel,
+                                     contact)
+
     def torque(self, plan: wbc.Plan, state: EnvState):
         """(12,) eq. 3 from the plan at the state's time."""
-        q_d, v_d, a_d, f, contact = wbc.plan_at(plan, state.t)
-        return self.ctl.torque(q_d, v_d, a_d, f, state.data.qpos, state.data.qvel, contact)
+        return self.action(plan, state)[0]
 
     def rollout(self, state: EnvState, mpc: MPCState, command, n_replans: int,
-                log_every: int = 1):
+                log_every: int = 1, record=None):
         """n_replans periods of 0.05 s (replan, then 50 steps of 1 ms) for one robot.
         Returns the final env and MPC states and the Trajectory. Not jitted here: jit
-        (and vmap) the caller, e.g. jax.jit(jax.vmap(expert.rollout, ...))."""
+        (and vmap) the caller, e.g. jax.jit(jax.vmap(expert.rollout, ...)).
+
+        record(state, action) -> (state, pytree), if given, is called at every 1 ms
+        step before the torque is applied (action as from `action`; it may advance the
+        state's sensor noise key); its outputs, stacked over all n_replans * 50 steps,
+        are Trajectory.records."""
         env, n = self.env, self.steps_per_replan
         if n % log_every:
             raise ValueError(f"log_every must divide {n}, got {log_every}")
@@ -165,31 +194,35 @@ class Expert:
             s, plan_old, plan_new, failed = carry
             plan = plan_new if delay == 0 else jax.tree.map(
                 lambda a, b: jnp.where(i < delay, a, b), plan_old, plan_new)
-            tau = self.torque(plan, s)
-            s = env.step(s, tau)
+            act = self.action(plan, s)
+            s, rec = (s, ()) if record is None else record(s, act)
+            s = env.step(s, act[0])
             failed = failed | env.failure(s)
-            return (s, plan_old, plan_new, failed), tau
+            return (s, plan_old, plan_new, failed), (act[0], rec)
 
         def log_block(carry, i0):
-            carry, taus = jax.lax.scan(ms_step, carry, i0 + jnp.arange(log_every))
+            carry, (taus, recs) = jax.lax.scan(ms_step, carry, i0 + jnp.arange(log_every))
             s, failed = carry[0], carry[3]
             row = (s.t, s.data.qpos, s.data.qvel, taus[-1], env.foot_contacts(s), failed)
-            return carry, row
+            return carry, (row, recs)
 
         def period(carry, _):
             s, mpc, failed = carry
             mpc, old = self.replan(mpc, s, command)
             (s, _, _, failed), rows = jax.lax.scan(
                 log_block, (s, old, mpc.plan, failed), jnp.arange(0, n, log_every))
+            rows, recs = rows
+            recs = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
             per = (mpc.plan.f[0], mpc.plan.contact[0], mpc.admm_iters, mpc.admm_converged,
                    mpc.ilqr_iters, mpc.ilqr_converged)
-            return (s, mpc, failed), (rows, per)
+            return (s, mpc, failed), (rows, per, recs)
 
         failed0 = env.failure(state)
-        (state, mpc, _), (rows, per) = jax.lax.scan(period, (state, mpc, failed0), None,
-                                                    n_replans)
+        (state, mpc, _), (rows, per, recs) = jax.lax.scan(
+            period, (state, mpc, failed0), None, n_replans)
         flat = [r.reshape((-1,) + r.shape[2:]) for r in rows]
-        traj = Trajectory(*flat, *per)
+        recs = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
+        traj = Trajectory(*flat, *per, records=recs)
         return state, mpc, traj
 
 

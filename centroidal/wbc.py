@@ -102,8 +102,14 @@ class WholeBodyController:
         a_c = jnp.linalg.solve(rows, rhs)
         return (m @ a_c + bias - jtf)[6:]
 
+    def torque_parts(self, q_des, v_des, a_des, f, q, v, contact=None):
+        """Eq. 3 at the measured q (19,), v (18,): (tau (12,) clipped to the torque
+        limit, and its structured parts tau_ff (12,), q_d (12,), v_d (12,) joints)."""
+        tau_ff = self.feedforward(q_des, v_des, a_des, f, contact)
+        tau = tau_ff + self.kp * (q_des[7:] - q[7:]) + self.kd * (v_des[6:] - v[6:])
+        tau = jnp.clip(tau, -self.torque_limit, self.torque_limit)
+        return tau, tau_ff, q_des[7:], v_des[6:]
+
     def torque(self, q_des, v_des, a_des, f, q, v, contact=None):
         """(12,) eq. 3 at the measured q (19,), v (18,), clipped to the torque limit."""
-        tau = self.feedforward(q_des, v_des, a_des, f, contact)
-        tau += self.kp * (q_des[7:] - q[7:]) + self.kd * (v_des[6:] - v[6:])
-        return jnp.clip(tau, -self.torque_limit, self.torque_limit)
+        return self.torque_parts(q_des, v_des, a_des, f, q, v, contact)[0]

@@ -63,9 +63,9 @@ def main() -> None:
             states = jax.vmap(env.reset)(keys)
         cmd = jnp.tile(jnp.array([vel, 0.0, 0.0]), (args.n, 1))
         t0 = time.perf_counter()
-        mpc = jax.jit(jax.vmap(expert.init))(states, cmd)
-        roll = jax.jit(jax.vmap(lambda s, m, c: expert.rollout(s, m, c, n_rep, 10)))
-        _, _, traj = jax.block_until_ready(roll(states, mpc, cmd))
+        roll = jax.jit(jax.vmap(lambda s, c: expert.rollout(s, expert.blank(s, c), c,
+                                                            n_rep, 10)))
+        _, _, traj = jax.block_until_ready(roll(states, cmd))
         wall = time.perf_counter() - t0
         failed = np.asarray(traj.failed)
         t = np.asarray(traj.t[0])

@@ -20,12 +20,13 @@ def trot(env):
     states = jax.vmap(lambda k, q: env.reset(k, q=q))(jax.random.split(jax.random.PRNGKey(0), 2),
                                                      jnp.asarray(q))
     cmd = jnp.array([[0.3, 0.0, 0.0], [0.2, 0.0, 0.1]])
-    init = jax.jit(jax.vmap(expert.init))
-    roll = jax.jit(jax.vmap(lambda s, m, c: expert.rollout(s, m, c, N_REPLANS, 10)))
-    mpc = init(states, cmd)
-    out = roll(states, mpc, cmd)
-    return dict(env=env, expert=expert, states=states, cmd=cmd, init=init, roll=roll,
-                mpc=mpc, out=out)
+
+    def run(s, c):  # the first replan of the rollout is the cold solve
+        return expert.rollout(s, expert.blank(s, c), c, N_REPLANS, 10)
+
+    roll = jax.jit(jax.vmap(run))
+    out = roll(states, cmd)
+    return dict(env=env, expert=expert, states=states, cmd=cmd, run=run, roll=roll, out=out)
 
 
 def test_short_closed_loop_trot_runs_and_moves_forward(trot):
@@ -45,18 +46,19 @@ def test_short_closed_loop_trot_runs_and_moves_forward(trot):
     np.testing.assert_allclose(f[..., 2].sum(-1).mean(), trot["env"].mass * 9.81, rtol=0.2)
 
 
-def test_batched_equals_looped_and_no_recompile(trot):
-    expert, env = trot["expert"], trot["env"]
+def test_batched_equals_looped_cold_start_equals_init_and_no_recompile(trot):
+    expert = trot["expert"]
     one = jax.tree.map(lambda a: a[1], trot["states"])
     cmd = trot["cmd"][1]
-    mpc = jax.jit(expert.init)(one, cmd)
-    np.testing.assert_allclose(mpc.plan.q, trot["mpc"].plan.q[1], atol=1e-4)
-    _, _, traj = jax.jit(lambda s, m, c: expert.rollout(s, m, c, N_REPLANS, 10))(one, mpc, cmd)
+    _, _, traj = jax.jit(trot["run"])(one, cmd)
     np.testing.assert_allclose(traj.q, trot["out"][2].q[1], atol=2e-3)
+    # the blank state's first replan is the same cold solve as init
+    mpc = jax.jit(expert.init)(one, cmd)
+    np.testing.assert_allclose(traj.plan_f[0], mpc.plan.f[0], atol=1e-3)
+    np.testing.assert_allclose(traj.admm_iters[0], mpc.admm_iters)
     # a second call with other values reuses the compiled rollout
-    trot["roll"](trot["states"], trot["mpc"], trot["cmd"] * 0.5)
-    assert trot["roll"]._cache_size() == 1 and trot["init"]._cache_size() == 1
-    del env
+    trot["roll"](trot["states"], trot["cmd"] * 0.5)
+    assert trot["roll"]._cache_size() == 1
 
 
 def test_kinematic_ilqr_cost_never_increases(trot):

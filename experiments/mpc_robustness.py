@@ -1,0 +1,113 @@
+"""NMPC expert robustness: survival of perturbed starts against perturbation scale.
+
+    python -m experiments.mpc_robustness                    # GPU: 256 rollouts x 5 s
+    python -m experiments.mpc_robustness --n 8 --seconds 1 --gaits trot   # CPU
+
+For each gait, the start points are the replanning times of the nominal trajectory
+(learning.collect); rollout r starts from point r // 2 with a contact-consistent
+perturbation (eq. 6-7) at the data-collection scales times each factor, and the expert
+runs --seconds from there (cold start). Survival = no SoloEnv.failure over the whole
+rollout (a start with a foot over 2 mm in the floor counts as a failure). Rows
+{gait, factor, scale, n, success_rate, invalid_starts, ...} go to
+experiments/results/mpc_robustness.json, with survival against factor and against time
+in mpc_robustness.png. A gait whose own nominal trajectory falls gets a row saying so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def parse() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--gaits", nargs="*", default=["trot", "bound", "jump"])
+    p.add_argument("--n", type=int, default=256)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--factors", type=float, nargs="*", default=[0.25, 0.5, 1.0, 2.0])
+    p.add_argument("--scale", type=float, default=None,
+                   help="data-collection scale (multiple of the public sigmas); "
+                        "default: CollectConfig's")
+    p.add_argument("--no-write", action="store_true")
+    return p.parse_args()
+
+
+def main() -> None:
+    args = parse()
+    import dataclasses
+
+    import numpy as np
+
+    from experiments.results_io import RESULTS, device_name, write_results
+    from learning.collect import CollectConfig, Collector
+
+    dev = device_name()
+    rows, curves = [], {}
+    print(f"{'gait':>6} {'factor':>6} {'scale':>6} {'n':>5} {'survive':>7} {'invalid':>7} "
+          f"{'wall s':>7}")
+    for gait in args.gaits:
+        cfg = CollectConfig(gait=gait, batch=args.n, episode_s=args.seconds,
+                            nominal_s=min(2.0, args.seconds - 0.5))
+        if args.scale is not None:
+            cfg = dataclasses.replace(cfg, scale=args.scale)
+        col = Collector(cfg)
+        try:
+            col.nominal()
+        except RuntimeError as e:
+            print(f"{gait:>6}: {e}")
+            rows.append(dict(device=dev, gait=gait, n=0, success_rate=0.0,
+                             note=f"nominal falls: {e}"))
+            continue
+        for f in args.factors:
+            t0 = time.perf_counter()
+            _, _, info = col.run_batch(0, factor=f)
+            wall = time.perf_counter() - t0
+            failed = info["failed"]  # (n, R) failed by the end of each period
+            ok = 1.0 - failed[:, -1].mean()
+            t_fail = (np.argmax(failed, 1) + 1) * 0.05
+            rows.append(dict(device=dev, gait=gait, factor=f, scale=round(cfg.scale * f, 4),
+                             n=args.n, seconds=args.seconds, success_rate=round(float(ok), 4),
+                             invalid_starts=info["invalid_starts"],
+                             median_failure_s=(float(np.median(t_fail[failed[:, -1]]))
+                                               if failed[:, -1].any() else None),
+                             velocity=cfg.resolved().velocity, wall_s=round(wall, 2)))
+            curves[(gait, f)] = 1.0 - failed.mean(0)
+            print(f"{gait:>6} {f:>6.2f} {cfg.scale * f:>6.3f} {args.n:>5} {ok:>7.1%} "
+                  f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
+    if args.no_write:
+        return
+    print("wrote", write_results("mpc_robustness", rows))
+    plot(rows, curves, RESULTS / "mpc_robustness.png")
+
+
+def plot(rows, curves, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for gait in sorted({r["gait"] for r in rows if "factor" in r}):
+        rs = [r for r in rows if r["gait"] == gait and "factor" in r]
+        a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o-", label=gait)
+        for (g, f), c in curves.items():
+            if g == gait:
+                b.plot(0.05 * np.arange(1, len(c) + 1), c, label=f"{gait} x{f:g}")
+    a.axhline(0.95, color="k", ls=":", lw=1)
+    a.set(xscale="log", xlabel="perturbation factor (x data-collection scale)",
+          ylabel="survival rate", ylim=(0, 1.02), title="survival vs perturbation scale")
+    b.set(xlabel="time since the perturbed start [s]", ylabel="surviving fraction",
+          ylim=(0, 1.02), title="survival over time")
+    a.legend()
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()

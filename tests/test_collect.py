@@ -1,0 +1,99 @@
+"""Batched data collection: actions consistent with eq. 3-5, resume, devices, errors.
+
+Tiny sizes (0.2 s episodes, batches of 2 over the two CPU test devices): one graph of
+the expert rollout compiles once per module and is shared through the fixture."""
+
+import jax
+import numpy as np
+import pytest
+
+from learning import actions, store
+from learning.collect import CollectConfig, Collector, collect
+from mjx_solo import parallel
+
+CFG = CollectConfig(gait="trot", skip_s=0.05, nominal_s=0.1, episode_s=0.2, batch=2)
+
+
+@pytest.fixture(scope="module")
+def col(env):
+    assert jax.local_device_count() == 2
+    c = Collector(CFG, env)
+    c.nominal()
+    return c
+
+
+@pytest.fixture(scope="module")
+def full(col, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    man = collect(CFG, out, samples=3 * 2 * 200, progress=False, collector=col)
+    return out, man
+
+
+def test_recorded_actions_reproduce_the_torque_through_eq_3_and_4(col, full):
+    d = store.load(full[0])
+    qj, vj = d["q"][..., 7:], d["v"][..., 6:]
+    # eq. 4 with the PD target of eq. 5 gives back the applied torque
+    tau4 = actions.pd_torque(d["pd_target"], qj, vj, CFG.pd_gains)
+    np.testing.assert_allclose(tau4, d["tau"], atol=2e-5 * np.abs(d["tau"]).max())
+    # eq. 3 with the structured action and the gait's gains (clipped as applied)
+    g, lim = col.expert.gait, col.env.torque_limit
+    tau3 = np.clip(d["tau_ff"] + g.kp * (d["q_des"] - qj) + g.kd * (d["v_des"] - vj), -lim, lim)
+    np.testing.assert_allclose(tau3, d["tau"], atol=1e-5)
+    # phase and state come from the same step, and steps are 1 ms apart
+    np.testing.assert_allclose(d["phase"][:, 1] - d["phase"][:, 0], 1e-3 / g.period, atol=1e-5)
+    np.testing.assert_allclose(d["state"][..., 0], d["q"][..., 2])
+    np.testing.assert_allclose(d["state"][..., 11:23], qj)
+    assert (d["meas"][..., 6:18] != qj).mean() > 0.9  # the measurement is noisy
+    np.testing.assert_allclose(d["meas"][..., 6:18], qj, atol=1e-4)
+
+
+def test_counts_and_perturbed_starts(col, full):
+    out, man = full
+    tot = man["totals"]
+    assert tot["samples"] >= 1200 and tot["samples"] == tot["kept_rollouts"] * 200
+    assert tot["kept_rollouts"] + tot["dropped_rollouts"] == 2 * tot["shards"]
+    d = store.load(out)
+    assert len(set(d["rollout_id"].tolist())) == len(d["rollout_id"])
+    assert set(np.round(d["t0"], 3)) <= set(np.round(col.points["t"], 3))
+    # starts are perturbed: two rollouts from the same point differ
+    q0 = d["q"][:, 0]
+    assert np.abs(q0[:, None] - q0[None]).max() > 1e-2
+
+
+def test_interrupted_run_resumes_to_the_same_dataset(col, full, tmp_path):
+    man = collect(CFG, tmp_path, samples=1200, progress=False, collector=col, max_batches=1)
+    assert not man["complete"] and len(man["shards"]) == 1
+    with pytest.raises(ValueError, match="did not finish"):
+        store.load(tmp_path)
+    man = collect(CFG, tmp_path, samples=1200, progress=False, collector=col)
+    a, b = store.load(tmp_path), store.load(full[0])
+    assert man["totals"] == full[1]["totals"]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_one_device_gives_the_same_rollouts_as_two(col, env):
+    one = Collector(CFG, env, mesh=parallel.batch_mesh(jax.local_devices()[:1]))
+    one.points = col.points
+    a, da, _ = one.run_batch(1)
+    b, db, _ = col.run_batch(1)
+    assert da == db
+    np.testing.assert_array_equal(a["rollout_id"], b["rollout_id"])
+    # the same up to float32 round-off: the two programs sum in different orders, and
+    # contact dynamics amplify the last bits over 200 steps (measured: 1.4e-4 at most)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-3, atol=1e-4 * max(1.0, np.abs(b[k]).max()),
+                                   err_msg=k)
+
+
+def test_bad_configurations_raise(env):
+    with pytest.raises(ValueError, match="episode_s"):
+        CollectConfig(episode_s=0).resolved()
+    with pytest.raises(ValueError, match="scale factor"):
+        CollectConfig(scale=-1).resolved()
+    with pytest.raises(ValueError, match="unknown gait"):
+        CollectConfig(gait="hop").resolved()
+    with pytest.raises(ValueError, match="not divisible"):
+        Collector(CollectConfig(batch=3), env)
+    with pytest.raises(ValueError, match="must not exceed episode_s"):
+        Collector(CollectConfig(episode_s=1.0, nominal_s=2.0), env).nominal()
