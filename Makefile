@@ -3,7 +3,6 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
-export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/build/jax_cache
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 

@@ -88,9 +88,13 @@ def contact_plan(gait: Gait, t0, base_xy, yaw, v_meas_xy, feet_now, command) -> 
     t = knot_times(jnp.asarray(t0, jnp.float32), n)  # (N+1,)
     offs = jnp.asarray(gait.offsets) * T
     phi = jnp.mod(t[:, None] + offs, T)  # (N+1, 4)
-    stance = phi <= st + 1e-6
+    # Until its first lift-off (gait.stand_first) a foot stands where it is.
+    first = jnp.asarray(gait.first_liftoff(), jnp.float32)
+    standing = t[:, None] <= first + 1e-6
+    stance = (phi <= st + 1e-6) | standing
     # Start of the stance containing t (stance) or of the next one (swing).
     t_td = jnp.where(stance, t[:, None] - phi, t[:, None] + T - phi)
+    t_td = jnp.where(standing, t0 - 1.0, t_td)  # the standing position: feet_now
     t_lo = jnp.where(stance, t_td + st, t[:, None] - (phi - st))  # end of stance / swing start
     ground = C.FOOT_RADIUS
 
@@ -99,7 +103,8 @@ def contact_plan(gait: Gait, t0, base_xy, yaw, v_meas_xy, feet_now, command) -> 
         return jnp.where((t_start <= t0 + 1e-6)[..., None], feet_now[None, :, :2], pred)
 
     hold = foothold(t_td)  # foothold of the current (stance) or next (swing) contact
-    prev = foothold(t_lo - st)  # the stance before the current swing
+    # the stance before the current swing (the standing position before the first one)
+    prev = foothold(jnp.where(t_lo <= first + 1e-6, t0 - 1.0, t_lo - st))
     s = jnp.clip((t[:, None] - t_lo) / jnp.maximum(T - st, 1e-6), 0.0, 1.0)
     blend = 10 * s**3 - 15 * s**4 + 6 * s**5
     swing_xy = prev + blend[..., None] * (hold - prev)

@@ -30,6 +30,7 @@ class Gait:
     horizon: float  # planning horizon as a multiple of T
     kp: float  # joint PD gains of eq. 3
     kd: float
+    stand_first: float = 0.0  # s: every foot stays down until its first lift-off >= this
     notes: str = ""
 
     def validate(self) -> None:
@@ -45,6 +46,16 @@ class Gait:
             raise ValueError(f"gait {self.name!r}: step_height >= 0 and nominal_height > 0")
         if self.kp < 0 or self.kd < 0:
             raise ValueError(f"gait {self.name!r}: gains must be >= 0")
+        if not self.stand_first >= 0:
+            raise ValueError(f"gait {self.name!r}: stand_first must be >= 0")
+
+    def first_liftoff(self) -> np.ndarray:
+        """(4,) time of each foot's first lift-off at or after stand_first [s]: before
+        it the foot stays in stance (the robot starts from standing; a jump needs its
+        full push-off, not the 0.05 s left of a stance under way at t = 0)."""
+        T, st, s = self.period, self.stance * self.period, self.stand_first
+        phi = np.mod(s + np.asarray(self.offsets) * T, T)
+        return s + np.mod(st - phi, T)
 
     @property
     def n_knots(self) -> int:
@@ -60,7 +71,8 @@ class Gait:
         xp = _xp(t)
         t = xp.asarray(t)[..., None]
         phi = xp.mod(t + xp.asarray(self.offsets) * self.period, self.period)
-        return (phi <= self.stance * self.period + 1e-9).astype(xp.float32)
+        stance = (phi <= self.stance * self.period + 1e-9) | (t < self.first_liftoff())
+        return stance.astype(xp.float32)
 
     def phase(self, t):
         xp = _xp(t)
@@ -80,10 +92,14 @@ GAITS: dict[str, Gait] = {
     for g in [
         Gait("trot", 0.5, 0.6, (0.0, 0.5, 0.5, 0.0), 0.05, 0.20, 1.0, 3.0, 0.15,
              notes="kd 0.05 -> 0.15: swing legs tracked their plan too loosely in MJX"),
-        Gait("jump", 0.5, 0.4, (0.3, 0.3, 0.3, 0.3), 0.05, 0.25, 2.0, 2.5, 0.08),
-        Gait("bound", 0.3, 0.5, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 1.5, 3.0, 0.05),
-        Gait("air_bound", 0.3, 0.4, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 2.0, 3.0, 0.05),
-        Gait("gallop", 0.5, 0.35, (0.0, 0.8, 0.7, 0.5), 0.08, 0.26, 2.0, 3.5, 0.1),
+        Gait("jump", 0.5, 0.4, (0.3, 0.3, 0.3, 0.3), 0.05, 0.25, 2.0, 2.5, 0.08,
+             stand_first=0.3, notes="stand_first 0.3 s: first lift-off at 0.55 s"),
+        Gait("bound", 0.3, 0.5, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 1.5, 3.0, 0.05,
+             stand_first=0.3),
+        Gait("air_bound", 0.3, 0.4, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 2.0, 3.0, 0.05,
+             stand_first=0.3),
+        Gait("gallop", 0.5, 0.35, (0.0, 0.8, 0.7, 0.5), 0.08, 0.26, 2.0, 3.5, 0.1,
+             stand_first=0.3),
         Gait("walk", 0.6, 0.8, (0.6, 0.0, 0.2, 0.8), 0.05, 0.24, 0.5, 3.5, 0.15),
         Gait("pace", 0.5, 0.6, (0.0, 0.5, 0.0, 0.5), 0.05, 0.22, 1.0, 3.0, 0.05,
              notes="not in the public set: lateral pairs with trot's timing"),

@@ -38,7 +38,9 @@ def test_flags_follow_phase_rule_and_grid(name):
     assert t[0] == pytest.approx(0.123, abs=1e-6) and t[1] == pytest.approx(0.15, abs=1e-6)
     np.testing.assert_allclose(np.diff(t)[1:], KNOT_DT, atol=1e-6)
     phi = np.mod(t[:, None] + np.asarray(g.offsets) * g.period, g.period)
-    np.testing.assert_array_equal(np.asarray(plan.contact), phi <= g.stance * g.period + 1e-6)
+    standing = t[:, None] <= g.first_liftoff() + 1e-6
+    np.testing.assert_array_equal(np.asarray(plan.contact),
+                                  (phi <= g.stance * g.period + 1e-6) | standing)
     np.testing.assert_allclose(plan.phase, np.mod(t, g.period) / g.period, atol=1e-6)
 
 
@@ -57,9 +59,26 @@ def test_footholds_and_swing():
     assert fl_new[0] > 0.19 + 0.5 * 0.5 * 0.5 * 0.6
 
 
+def test_standing_start_then_the_first_full_push_off():
+    g = get_gait("jump")  # public offsets: at t = 0 only 0.05 s of stance were left
+    np.testing.assert_allclose(g.first_liftoff(), 0.55, atol=1e-9)
+    plan = _plan(g, 0.0, cmd=(0.3, 0.0, 0.0), v=(0.0, 0.0))
+    t, c, feet = np.asarray(plan.t), np.asarray(plan.contact), np.asarray(plan.feet)
+    assert (c[t <= 0.55 + 1e-6] == 1).all() and (c[(t > 0.56) & (t < 0.85)] == 0).all()
+    # standing feet stay where they are, and the first swing starts from there
+    down = feet[t <= 0.55 + 1e-6]
+    np.testing.assert_allclose(down, np.broadcast_to(FEET, down.shape), atol=1e-6)
+    k = np.argmax(t > 0.56)
+    assert np.abs(feet[k, :, :2] - FEET[:, :2]).max() < 0.05
+    b = get_gait("bound")
+    np.testing.assert_allclose(b.first_liftoff(), [0.45, 0.45, 0.3, 0.3], atol=1e-9)
+    trot = get_gait("trot")  # no standing start: the first lift-off is the phase rule's
+    np.testing.assert_allclose(trot.first_liftoff(), [0.3, 0.05, 0.05, 0.3], atol=1e-9)
+
+
 def test_apex_height_at_mid_swing():
     g = get_gait("bound")
-    t_mid = (g.stance + 0.5 * (1 - g.stance)) * g.period  # FL mid-swing (offset 0)
+    t_mid = (g.stance + 0.5 * (1 - g.stance) + 2) * g.period  # FL mid-swing (offset 0)
     plan = _plan(g, t_mid - 1e-4)
     assert float(plan.feet[0, 0, 2]) == pytest.approx(0.016 + g.step_height, abs=1e-4)
 
