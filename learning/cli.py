@@ -1,0 +1,230 @@
+"""Command line for training and closed-loop evaluation.
+
+    python -m learning.cli train --data DIR --network policy --action-space pd --out DIR
+    python -m learning.cli evaluate --gait trot --policy DIR [--estimator DIR]
+        [--end-to-end DIR] --episodes 100 --seconds 10 [--push] [--timing] [--write]
+
+evaluate runs, from the same perturbed starts: the expert (unless --no-expert), the
+policy on the ground-truth state (--policy: input "state"), estimator + policy
+(--policy and --estimator: "estimator"), the end-to-end network (--end-to-end:
+"end_to_end"). --write stores rows in experiments/results (or --results-dir) by the
+project's convention (experiments.results_io.write_results): eval_success
+{gait, action_space, input, n, success_rate, velocity_error, ...}, push_recovery
+{gait, action_space, input, direction_deg, max_impulse_ns, ...} and compute_time
+{what, device, us_per_call}; rows of the same device and key are replaced, others kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROLE_FLAGS = {"policy": "--policy", "estimator": "--estimator", "end_to_end": "--end-to-end"}
+
+
+def _fail(msg: str):
+    raise SystemExit(f"error: {msg}")
+
+
+def load_network(path, role: str):
+    """(Predictor, TrainConfig) of the run directory `path`, checked to be a `role`
+    network; SystemExit with what to fix otherwise."""
+    from learning import train
+
+    flag = ROLE_FLAGS[role]
+    try:
+        res = train.load(path)
+    except FileNotFoundError as e:
+        _fail(f"{flag} {path}: {e}. Pass the --out directory of a finished "
+              f"`python -m learning.cli train --network {role}` run.")
+    except ValueError as e:
+        _fail(f"{flag} {path}: {e}. The run directory is damaged: retrain it "
+              f"(`python -m learning.cli train ... --out {path}` with a fresh directory).")
+    if res.config.network != role:
+        _fail(f"{flag} {path} holds a {res.config.network!r} network, not a {role!r} one")
+    return res.predictor(0), res.config
+
+
+def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:
+    """{input name: Controller} from run directories (None: not evaluated)."""
+    from learning.controllers import make_controller
+
+    if estimator is not None and policy is None:
+        _fail("--estimator needs --policy (the estimator's state goes to that policy)")
+    if policy is None and end_to_end is None:
+        _fail("give --policy DIR and/or --end-to-end DIR")
+    out = {}
+    try:
+        if policy is not None:
+            pol, pcfg = load_network(policy, "policy")
+            out["state"] = make_controller(env, gait, "state", pcfg.action_space, policy=pol)
+            if estimator is not None:
+                est, _ = load_network(estimator, "estimator")
+                out["estimator"] = make_controller(env, gait, "estimator", pcfg.action_space,
+                                                   policy=pol, estimator=est)
+        if end_to_end is not None:
+            e2e, ecfg = load_network(end_to_end, "end_to_end")
+            out["end_to_end"] = make_controller(env, gait, "end_to_end", ecfg.action_space,
+                                                end_to_end=e2e)
+    except ValueError as e:
+        _fail(str(e))
+    return out
+
+
+def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None):
+    """write_results, keeping this device's earlier rows whose key differs."""
+    from experiments import results_io
+
+    path = Path(out_dir or results_io.RESULTS) / f"{name}.json"
+    dev = results_io.device_name()
+    old = []
+    if path.exists():
+        try:
+            old = json.loads(path.read_text()).get("rows", [])
+        except (json.JSONDecodeError, AttributeError):
+            old = []
+    new = {tuple(r.get(k) for k in keys) for r in rows}
+    kept = [r for r in old if r.get("device") == dev and tuple(r.get(k) for k in keys) not in new]
+    return results_io.write_results(name, kept + rows, out_dir)
+
+
+def cmd_train(a) -> None:
+    from learning import store, train
+
+    try:
+        arrays = store.load(a.data)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(f"--data {a.data}: {e}")
+    kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
+              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0])
+    if a.policy_hidden:
+        kw["policy_hidden"] = tuple(a.policy_hidden)
+    if a.estimator_hidden:
+        kw["estimator_hidden"] = tuple(a.estimator_hidden)
+    try:
+        cfg = train.TrainConfig(**kw)
+        res = train.train_many(cfg, arrays, a.seeds, a.out, stop_after=a.stop_after)
+    except ValueError as e:
+        _fail(str(e))
+    print(json.dumps({"out": str(a.out), "epoch": res.epoch,
+                      "test_loss": res.curves["test_loss"][-1] if res.curves["test_loss"]
+                      else None}))
+
+
+def cmd_evaluate(a) -> None:
+    from centroidal import mpc as MPC
+    from experiments.results_io import device_name
+    from learning import push as PU
+    from learning import timing
+    from learning.evaluate import EvalConfig, evaluate
+    from mjx_solo.env import SoloEnv
+
+    try:
+        cfg = EvalConfig(gait=a.gait, episodes=a.episodes, seconds=a.seconds, scale=a.scale,
+                         seed=a.seed).resolved()
+    except ValueError as e:
+        _fail(str(e))
+    env = SoloEnv()
+    ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end)
+    try:
+        res = evaluate(env, ctrls, cfg, with_expert=not a.no_expert)
+    except ValueError as e:
+        _fail(str(e))
+    dev = device_name()
+    rows = [] if res["expert"] is None else [
+        dict(gait=a.gait, action_space="nmpc", input="expert", device=dev, **res["expert"])]
+    rows += [dict(gait=a.gait, action_space=c.action_space, input=name, device=dev, **res[name])
+             for name, c in ctrls.items()]
+    push_rows, time_rows = [], []
+    if a.push:
+        pcfg = PU.PushConfig(episodes=a.push_episodes, iters=a.push_iters)
+        runners = {name: (c.action_space, PU.controller_runner(c, pcfg)) for name, c in
+                   ctrls.items()}
+        if a.push_expert:
+            runners["expert"] = ("nmpc", PU.expert_runner(MPC.Expert(env, a.gait),
+                                                          cfg.command, pcfg))
+        for name, (space, run) in runners.items():
+            print(f"[push] {name}: {pcfg.directions} directions x {pcfg.episodes} episodes")
+            r = PU.push_recovery(run, res["starts"], pcfg, env.dt, progress=print)
+            for i, deg in enumerate(r["direction_deg"]):
+                push_rows.append(dict(gait=a.gait, action_space=space, input=name,
+                                      direction_deg=float(deg), device=dev,
+                                      max_impulse_ns=float(r["max_impulse_ns"][i]),
+                                      min_impulse_ns=float(r["min_impulse_ns"][i]),
+                                      verified_fraction=float(r["verified_fraction"][i]),
+                                      episodes=pcfg.episodes, iters=pcfg.iters))
+    if a.timing:
+        cpu = f"cpu ({__import__('os').cpu_count()} cores)"
+        for name, c in ctrls.items():
+            us = timing.controller_us(c, a.timing_calls)
+            time_rows.append(dict(what=f"{name} {c.action_space} action", gait=a.gait,
+                                  device=cpu, us_per_call=us))
+            print(f"[timing] {time_rows[-1]}")
+        us = timing.expert_replan_us(MPC.Expert(env, a.gait), cfg.command)
+        time_rows.append(dict(what="nmpc replan", gait=a.gait, device=cpu, us_per_call=us))
+        print(f"[timing] {time_rows[-1]}")
+    for r in rows:
+        print(json.dumps(r))
+    if a.write:
+        merge_rows("eval_success", rows, ("gait", "action_space", "input"), a.results_dir)
+        if push_rows:
+            merge_rows("push_recovery", push_rows,
+                       ("gait", "action_space", "input", "direction_deg"), a.results_dir)
+        if time_rows:
+            merge_rows("compute_time", time_rows, ("what", "gait"), a.results_dir)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m learning.cli", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train a network on a collected dataset")
+    t.add_argument("--data", required=True, help="dataset directory (learning.collect --out)")
+    t.add_argument("--network", required=True, choices=["policy", "estimator", "end_to_end"])
+    t.add_argument("--action-space", default="pd", choices=["torque", "structured", "pd"])
+    t.add_argument("--out", required=True, help="run directory (resumed if it exists)")
+    t.add_argument("--epochs", type=int, default=500)
+    t.add_argument("--batch-size", type=int, default=64)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--n-hist", type=int, default=10)
+    t.add_argument("--seeds", type=int, nargs="+", default=[0])
+    t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
+    t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
+    t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")
+    t.set_defaults(fn=cmd_train)
+    e = sub.add_parser("evaluate", help="closed-loop evaluation against the expert")
+    e.add_argument("--gait", default="trot")
+    e.add_argument("--policy", default=None)
+    e.add_argument("--estimator", default=None)
+    e.add_argument("--end-to-end", default=None)
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seconds", type=float, default=10.0)
+    e.add_argument("--scale", type=float, default=1.0, help="x the collection scales")
+    e.add_argument("--seed", type=int, default=12345)
+    e.add_argument("--no-expert", action="store_true")
+    e.add_argument("--push", action="store_true", help="push recovery search")
+    e.add_argument("--push-episodes", type=int, default=1, help="starts per direction")
+    e.add_argument("--push-iters", type=int, default=6)
+    e.add_argument("--push-expert", action="store_true", help="also push the expert")
+    e.add_argument("--timing", action="store_true", help="compute time per action")
+    e.add_argument("--timing-calls", type=int, default=1000)
+    e.add_argument("--write", action="store_true", help="write results JSON")
+    e.add_argument("--results-dir", default=None)
+    e.set_defaults(fn=cmd_evaluate)
+    return p
+
+
+def main(argv=None) -> None:
+    a = parser().parse_args(argv)
+    if a.command == "evaluate":
+        from centroidal.gaits import GAITS
+
+        if a.gait not in GAITS:
+            _fail(f"unknown gait {a.gait!r}; known gaits: {', '.join(GAITS)}")
+    a.fn(a)
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

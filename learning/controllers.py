@@ -1,0 +1,220 @@
+"""Closed-loop controllers for the learned policies, and their 1 kHz MJX rollout.
+
+Notation (one robot; the rollout vmaps over B episodes and shards them over devices):
+    ns = 43 state (SoloEnv.state_vector), nm = 30 measurement [acc, gyro, q_j, v_j],
+    H = n_hist measurement steps, na the action width (actions.action_dim),
+    phase () = mod(t, T) / T with T the gait's period and t the episode clock.
+A controller is a pytree (network weights are leaves, the rest static) with
+    init(env_state, phase) -> carry
+    act(carry, env_state, meas (nm,), phase ()) -> (tau (12,), carry)
+and kinds
+    "zero"       tau = 0 (tests)
+    "state"      policy([state_vector, phase]) on the ground-truth state (section 4.1)
+    "estimator"  state_hat = estimator([hist, phase]); policy([state_hat, phase]) (4.2)
+    "end_to_end" end_to_end([hist, phase]) (4.3)
+hist (H nm,) is the closed-loop measurement history (networks.init_history at the
+first step, networks.push_history after), the same as networks.measurement_history
+of the recorded measurements. The action becomes a torque by actions.action_to_torque
+with the joint positions and velocities the controller sees (ground truth for
+"state", the noisy encoders meas[6:30] otherwise), clipped to env.torque_limit.
+
+Each 1 ms step (the dataset's order, learning.collect): measure (noise key advances),
+phase from the clock, act, env.step, failure (sticky, also checked at the start).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from centroidal.gaits import get_gait
+from learning import actions, networks
+from learning.networks import MEAS_DIM, STATE_DIM, Predictor
+from mjx_solo import parallel
+from mjx_solo.env import SoloEnv
+
+KINDS = ("zero", "state", "estimator", "end_to_end")
+
+
+@struct.dataclass
+class Controller:
+    env: SoloEnv = struct.field(pytree_node=False)
+    kind: str = struct.field(pytree_node=False)
+    period: float = struct.field(pytree_node=False)  # gait period T [s]
+    action_space: str = struct.field(pytree_node=False, default="torque")
+    n_hist: int = struct.field(pytree_node=False, default=1)
+    pd_gains: actions.PDGains = struct.field(pytree_node=False, default=actions.PDGains())
+    tracking: actions.PDGains | None = struct.field(pytree_node=False, default=None)
+    policy: Predictor | None = None
+    estimator: Predictor | None = None
+    end_to_end: Predictor | None = None
+
+    def init(self, env_state, phase):
+        """Carry before the first step: {"hist" (H nm,), "first" (), "estimate" (ns,)}."""
+        del env_state, phase
+        return dict(hist=jnp.zeros(self.n_hist * MEAS_DIM), first=jnp.array(True),
+                    estimate=jnp.zeros(STATE_DIM))
+
+    def act(self, carry, env_state, meas, phase):
+        """(tau (12,), carry): see the module docstring."""
+        d = env_state.data
+        return self.act_core(carry, self.env.state_vector(env_state), meas, phase,
+                             d.qpos[7:], d.qvel[6:])
+
+    def act_core(self, carry, state, meas, phase, q_j, v_j):
+        """The robot-side computation (what is timed): state (ns,) ground truth (used by
+        "state" only), meas (nm,), phase (), q_j, v_j (12,) true joints (for "state")."""
+        ph = jnp.reshape(phase, (1,)).astype(jnp.float32)
+        if self.kind == "zero":
+            return jnp.zeros(12), carry
+        if self.kind == "state":
+            a = networks.apply(self.policy, jnp.concatenate([state, ph]))
+        else:
+            hist = jnp.where(carry["first"], networks.init_history(meas, self.n_hist),
+                             networks.push_history(carry["hist"], meas))
+            x = jnp.concatenate([hist, ph])
+            if self.kind == "estimator":
+                est = networks.apply(self.estimator, x)
+                a = networks.apply(self.policy, jnp.concatenate([est, ph]))
+            else:
+                est, a = carry["estimate"], networks.apply(self.end_to_end, x)
+            carry = dict(hist=hist, first=jnp.array(False), estimate=est)
+            q_j, v_j = meas[6:18], meas[18:30]
+        tau = actions.action_to_torque(self.action_space, a, q_j, v_j,
+                                       torque_limit=self.env.torque_limit,
+                                       pd_gains=self.pd_gains, tracking_gains=self.tracking)
+        return tau, carry
+
+
+def _io(p: Predictor) -> tuple[int, int]:
+    return p.in_norm.dim, p.out_norm.dim
+
+
+def _check(name: str, p: Predictor, want_in: int, want_out: int, hint: str) -> None:
+    if not isinstance(p, Predictor):
+        raise TypeError(f"{name} must be a networks.Predictor, got {type(p).__name__}")
+    if _io(p) != (want_in, want_out):
+        raise ValueError(f"{name} network maps {_io(p)[0]} -> {_io(p)[1]}, but {hint} needs "
+                         f"{want_in} -> {want_out}")
+
+
+def n_hist_of(p: Predictor, name: str) -> int:
+    """H of a network whose input is [history (H nm), phase]; ValueError otherwise."""
+    d = _io(p)[0] - 1
+    if d < MEAS_DIM or d % MEAS_DIM:
+        raise ValueError(f"{name} network input width {d + 1} is not H * {MEAS_DIM} + 1 "
+                         f"(a measurement history and the phase): is it a state policy?")
+    return d // MEAS_DIM
+
+
+def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd", *,
+                    policy=None, estimator=None, end_to_end=None,
+                    pd_gains: actions.PDGains = actions.PDGains()) -> Controller:
+    """A controller of `kind` for `gait` (its period, and its eq. 3 kp, kd for the
+    structured space), checking the networks' input/output widths against the mode."""
+    g = get_gait(gait)
+    if kind not in KINDS:
+        raise ValueError(f"unknown controller kind {kind!r}; valid ones are {list(KINDS)}")
+    na = actions.action_dim(action_space)
+    c = Controller(env, kind, g.period, action_space, 1, pd_gains,
+                   actions.PDGains(g.kp, g.kd))
+    if kind in ("state", "estimator"):
+        if policy is None:
+            raise ValueError(f"the {kind!r} controller needs a policy network")
+        _check("policy", policy, STATE_DIM + 1, na, f"a {action_space} policy on [state, phase]")
+        c = c.replace(policy=policy)
+    if kind == "estimator":
+        if estimator is None:
+            raise ValueError("the 'estimator' controller needs an estimator network")
+        h = n_hist_of(estimator, "estimator")
+        _check("estimator", estimator, h * MEAS_DIM + 1, STATE_DIM, "a state estimator")
+        c = c.replace(estimator=estimator, n_hist=h)
+    if kind == "end_to_end":
+        if end_to_end is None:
+            raise ValueError("the 'end_to_end' controller needs an end_to_end network")
+        h = n_hist_of(end_to_end, "end_to_end")
+        _check("end_to_end", end_to_end, h * MEAS_DIM + 1, na,
+               f"a {action_space} end-to-end network")
+        c = c.replace(end_to_end=end_to_end, n_hist=h)
+    return c
+
+
+@struct.dataclass
+class Log:
+    """Every log_every ms after the step, leading axis (S,) (and (B,) when batched)."""
+
+    t: jax.Array  # (S,) episode clock [s]
+    q: jax.Array  # (S, 19)
+    v: jax.Array  # (S, 18)
+    failed: jax.Array  # (S,) bool, sticky
+
+
+def rollout(ctrl: Controller, state, n_steps: int, log_every: int = 10, record=None):
+    """n_steps 1 ms steps of one robot from env state `state` (its clock is the
+    episode clock). Returns (final state, Log, records); record(state, meas, carry,
+    tau) -> pytree, if given, is stacked over the n_steps steps (else records = ())."""
+    env = ctrl.env
+    if n_steps % log_every:
+        raise ValueError(f"log_every {log_every} must divide n_steps {n_steps}")
+
+    def step(c, _):
+        s, carry, failed = c
+        meas, s = env.measure(s)
+        phase = jnp.mod(s.t, ctrl.period) / ctrl.period
+        tau, carry = ctrl.act(carry, s, meas, phase)
+        rec = () if record is None else record(s, meas, carry, tau)
+        s = env.step(s, tau)
+        return (s, carry, failed | env.failure(s)), rec
+
+    def block(c, _):
+        c, recs = jax.lax.scan(step, c, None, log_every)
+        s = c[0]
+        return c, (Log(s.t, s.data.qpos, s.data.qvel, c[2]), recs)
+
+    carry0 = ctrl.init(state, jnp.mod(state.t, ctrl.period) / ctrl.period)
+    (state, _, _), (log, recs) = jax.lax.scan(block, (state, carry0, env.failure(state)),
+                                              None, n_steps // log_every)
+    recs = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
+    return state, log, recs
+
+
+def start_state(env: SoloEnv, key, q, v, t0, wrench, t_push):
+    """Env state at q (19,), v (18,) with the clock at t0 and a 1 ms push of wrench (6,)
+    centred on the step at t_push (inf: none)."""
+    s = env.reset(key, q=q, v=v).replace(t=jnp.asarray(t0, jnp.float32))
+    return env.with_push(s, wrench, t_push - 0.5 * env.dt, env.dt)
+
+
+def _sharded_with_replicated_first(fn, mesh):
+    """jit(shard_map(fn)): the first argument replicated, the others split on axis 0."""
+    if mesh.devices.size == 1:
+        return jax.jit(fn)
+    mapped = jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(parallel.AXIS)),
+                           out_specs=P(parallel.AXIS), check_vma=False)
+    return jax.jit(mapped, out_shardings=NamedSharding(mesh, P(parallel.AXIS)))
+
+
+@functools.lru_cache(maxsize=32)
+def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, record=None):
+    """Jitted f(ctrl, starts) -> (Log (B, S, ...), records (B, n_steps, ...)) over B
+    episodes, sharded over mesh (default: all local devices; B must divide evenly).
+    starts: dict key (B, 2) uint32, q (B, 19), v (B, 18), t0 (B,), wrench (B, 6),
+    t_push (B,). Cached: the same arguments give the same compiled function, and
+    another controller of the same kind and sizes (other weights) does not recompile."""
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+
+    def one(ctrl, st):
+        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"])
+        _, log, recs = rollout(ctrl, s, n_steps, log_every, record)
+        return log, recs
+
+    return _sharded_with_replicated_first(jax.vmap(one, in_axes=(None, 0)), mesh)
+
+
+__all__ = ["Controller", "KINDS", "Log", "batched_rollout", "make_controller", "n_hist_of",
+           "rollout", "start_state"]

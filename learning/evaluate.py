@@ -1,0 +1,224 @@
+"""Closed-loop evaluation of learned controllers and of the NMPC expert (section 4).
+
+Notation: N episodes (a multiple of the device count), each `seconds` long at 1 kHz,
+logged every log_every ms (S = seconds / (log_every dt) rows); v_cmd the gait's
+forward command (learning.collect.DEFAULT_VELOCITY); v_fwd the base velocity along
+the heading (world velocity rotated by the base yaw).
+    starts: episode i starts at nominal point i mod P (Collector.nominal), perturbed by
+      eq. 6-7 (learning.perturb at the collection scales x scale, key fold_in(seed, i));
+      the episode clock starts at the point's t, so the gait phase continues. A start
+      with a foot more than 2 mm in the floor is invalid (as in collection) and left out.
+    success: no SoloEnv.failure (height outside [0.15, 1] m, tilt > 30 deg, body
+      contact) at any 1 ms step of the episode.
+    v_forward: mean of v_fwd over the second half; velocity_error |v_forward - v_cmd|
+      and velocity_error_expert |v_forward - v_forward of the expert from the same
+      start| are averaged over the successful episodes (both successful for the latter).
+Push recovery and compute time are in learning.push. `evaluate` is the top-level
+entry (it jits, through controllers.batched_rollout and expert_rollout).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from centroidal import kinematics as K
+from centroidal import mpc as MPC
+from centroidal.gaits import KNOT_DT, get_gait
+from learning import collect
+from learning import perturb as P
+from learning.controllers import Controller, Log, batched_rollout, start_state
+from mjx_solo import parallel
+from mjx_solo.env import SoloEnv, quat_yaw
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    gait: str = "trot"
+    episodes: int = 100
+    seconds: float = 10.0
+    scale: float = 1.0  # x the collection's perturbation scales (0: nominal starts)
+    seed: int = 12345  # not collection's seed 0: evaluation starts differ from the data's
+    log_every: int = 10  # ms between logged rows (divides 50)
+    velocity: float | None = None  # None: the collection default of the gait
+
+    def resolved(self) -> EvalConfig:
+        get_gait(self.gait)  # a clear error for an unknown gait
+        v = collect.DEFAULT_VELOCITY.get(self.gait, 0.3) if self.velocity is None \
+            else self.velocity
+        if self.episodes < 1 or not self.seconds > 0 or self.scale < 0:
+            raise ValueError(f"need episodes >= 1, seconds > 0, scale >= 0; got "
+                             f"{self.episodes}, {self.seconds}, {self.scale}")
+        n_rep = self.seconds / KNOT_DT
+        if abs(n_rep - round(n_rep)) > 1e-6:
+            raise ValueError(f"seconds must be a multiple of {KNOT_DT} s (the expert "
+                             f"replans every {KNOT_DT} s), got {self.seconds}")
+        if 50 % self.log_every:
+            raise ValueError(f"log_every must divide 50, got {self.log_every}")
+        return EvalConfig(self.gait, self.episodes, self.seconds, self.scale, self.seed,
+                          self.log_every, float(v))
+
+    @property
+    def command(self) -> np.ndarray:
+        return np.array([self.resolved().velocity, 0.0, 0.0], np.float32)
+
+
+def nominal_points(env: SoloEnv, gait: str, mesh=None) -> dict:
+    """Collector(...).nominal() start points t (P,), q (P, 19), v (P, 18), contact (P, 4),
+    with a batch of one robot per device (the nominal is one unperturbed rollout)."""
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+    c = collect.CollectConfig(gait=gait, batch=mesh.devices.size)
+    c = collect.CollectConfig(gait=gait, batch=mesh.devices.size,
+                              episode_s=c.skip_s + c.nominal_s)
+    return collect.Collector(c, env, mesh).nominal()
+
+
+@functools.lru_cache(maxsize=8)
+def kinematics(env: SoloEnv) -> K.Kinematics:
+    """One Kinematics per environment (so the jitted perturbation is shared)."""
+    return K.Kinematics.from_env(env)
+
+
+@functools.lru_cache(maxsize=8)
+def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
+    def one(key, q, v, contact, factor):
+        k_p, k_env = jax.random.split(key)
+        _, _, d_c = P.perturb(kin, k_p, q, v, contact, scales)
+        q1 = K.integrate(q, factor * d_c[:18])
+        return k_env, q1, v + factor * d_c[18:], P.foot_clearance(kin, q1) > -2e-3
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None)))
+
+
+def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
+    """Episode starts (numpy): key (N, 2), q (N, 19), v (N, 18), t0 (N,), valid (N,),
+    yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push)."""
+    cfg = cfg.resolved()
+    n = cfg.episodes
+    ids = np.arange(n)
+    p = ids % len(points["t"])
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(ids)
+    fn = _perturb_fn(kinematics(env), P.public_scales(cfg.gait))
+    k, q, v, ok = jax.device_get(fn(
+        keys, *(jnp.asarray(points[f][p], jnp.float32) for f in ("q", "v", "contact")),
+        jnp.float32(cfg.scale)))
+    yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(q[:, 3:7])))
+    return dict(key=np.asarray(k), q=q, v=v, t0=np.asarray(points["t"][p], np.float32),
+                valid=np.asarray(ok), yaw0=yaw0, wrench=np.zeros((n, 6), np.float32),
+                t_push=np.full(n, np.inf, np.float32))
+
+
+ROLLOUT_KEYS = ("key", "q", "v", "t0", "wrench", "t_push")
+
+
+def _device_args(starts: dict, mesh):
+    return parallel.shard_batch({k: jnp.asarray(starts[k]) for k in ROLLOUT_KEYS}, mesh)
+
+
+def run_controller(ctrl: Controller, starts: dict, seconds: float, log_every: int = 10,
+                   mesh=None) -> Log:
+    """Log (N, S, ...) of the controller from the starts (numpy on return)."""
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+    parallel.check_divisible(len(starts["t0"]), mesh)
+    fn = batched_rollout(ctrl.env, int(round(seconds / ctrl.env.dt)), log_every, mesh)
+    return jax.device_get(fn(ctrl, _device_args(starts, mesh))[0])
+
+
+@functools.lru_cache(maxsize=8)
+def expert_rollout(expert: MPC.Expert, n_replans: int, log_every: int = 10, mesh=None):
+    """Jitted, sharded f(starts, command (N, 3)) -> Log (N, S, ...) of the expert
+    (Expert.rollout from a blank MPC state: the first replan solves cold)."""
+    env = expert.env
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+
+    def one(st, command):
+        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"])
+        _, _, tr = expert.rollout(s, expert.blank(s, command), command, n_replans, log_every)
+        return Log(tr.t, tr.q, tr.v, tr.failed)
+
+    return parallel.sharded(jax.vmap(one), mesh)
+
+
+def run_expert(expert: MPC.Expert, starts: dict, seconds: float, command,
+               log_every: int = 10, mesh=None) -> Log:
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+    n = len(starts["t0"])
+    parallel.check_divisible(n, mesh)
+    fn = expert_rollout(expert, int(round(seconds / KNOT_DT)), log_every, mesh)
+    cmd = jnp.broadcast_to(jnp.asarray(command, jnp.float32), (n, 3))
+    return jax.device_get(fn(_device_args(starts, mesh), parallel.shard_batch(cmd, mesh)))
+
+
+def episode_metrics(log: Log, t0, seconds: float, v_cmd: float) -> dict:
+    """Per episode (numpy, (N,)): success, v_forward, velocity_error, height (the mean
+    base height over the second half) and min_height over the whole episode."""
+    t, q, v = (np.asarray(a) for a in (log.t, log.q, log.v))
+    second = (t - np.asarray(t0)[:, None]) >= 0.5 * seconds - 1e-6  # (N, S)
+    w = second / second.sum(1, keepdims=True)
+    yaw = np.asarray(jax.vmap(jax.vmap(quat_yaw))(jnp.asarray(q[..., 3:7])))
+    v_fwd = np.cos(yaw) * v[..., 0] + np.sin(yaw) * v[..., 1]
+    v_mean = (w * v_fwd).sum(1)
+    return dict(success=~np.asarray(log.failed)[:, -1], v_forward=v_mean,
+                velocity_error=np.abs(v_mean - v_cmd), height=(w * q[..., 2]).sum(1),
+                min_height=q[..., 2].min(1))
+
+
+def _mean(x, mask) -> float | None:
+    return float(np.mean(x[mask])) if mask.any() else None
+
+
+def summarize(m: dict, valid, expert: dict | None = None) -> dict:
+    """Aggregate episode_metrics over the valid starts (means over successes; None
+    where no episode qualifies)."""
+    valid = np.asarray(valid, bool)
+    ok = m["success"] & valid
+    out = dict(n=int(valid.sum()), n_invalid=int((~valid).sum()),
+               success_rate=float(ok.sum() / max(valid.sum(), 1)),
+               velocity_error=_mean(m["velocity_error"], ok),
+               v_forward=_mean(m["v_forward"], ok), height=_mean(m["height"], ok))
+    if expert is not None:
+        both = ok & expert["success"]
+        out["velocity_error_expert"] = _mean(np.abs(m["v_forward"] - expert["v_forward"]), both)
+    return out
+
+
+def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
+             points: dict | None = None, with_expert: bool = True, mesh=None,
+             progress=print) -> dict:
+    """Run every controller (name -> Controller) and, if with_expert, the expert from
+    the same starts. Returns {"starts", "expert": summary | None, name: summary, ...,
+    "metrics": {name: episode_metrics}}. points: nominal start points (default
+    nominal_points(env, cfg.gait))."""
+    cfg = cfg.resolved()
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+    parallel.check_divisible(cfg.episodes, mesh)
+    for name, c in controllers.items():
+        if abs(c.period - get_gait(cfg.gait).period) > 1e-9:
+            raise ValueError(f"controller {name!r} was built for another gait's period")
+    expert = MPC.Expert(env, cfg.gait) if with_expert else None
+    if points is None:
+        progress(f"[eval] nominal {cfg.gait} trajectory (start points)")
+        points = nominal_points(env, cfg.gait, mesh)
+    starts = perturbed_starts(env, points, cfg)
+    out, metrics = dict(starts=starts, expert=None), {}
+    if expert is not None:
+        progress(f"[eval] expert: {cfg.episodes} episodes x {cfg.seconds} s")
+        log = run_expert(expert, starts, cfg.seconds, cfg.command, cfg.log_every, mesh)
+        metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
+        out["expert"] = summarize(metrics["expert"], starts["valid"])
+        progress(f"[eval] expert: {out['expert']}")
+    for name, c in controllers.items():
+        progress(f"[eval] {name}: {cfg.episodes} episodes x {cfg.seconds} s")
+        log = run_controller(c, starts, cfg.seconds, cfg.log_every, mesh)
+        metrics[name] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
+        out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"))
+        progress(f"[eval] {name}: {out[name]}")
+    out["metrics"] = metrics
+    return out
+
+
+__all__ = ["EvalConfig", "episode_metrics", "evaluate", "expert_rollout", "nominal_points",
+           "perturbed_starts", "run_controller", "run_expert", "summarize"]

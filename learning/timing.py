@@ -1,0 +1,63 @@
+"""Compute time per action (section 4.2: ~0.5 ms for the policy, ~35 ms per NMPC replan).
+
+Both are measured the same way on one robot: the step is jitted and compiled first,
+then called n times with block_until_ready, and the median wall time is reported in
+microseconds. The learned controller's step is Controller.act_core (network forward
+passes and, for "estimator" / "end_to_end", the history update; inputs are the
+robot-side arrays, not the simulator state). The expert's is Expert.replan (contact
+plan, ADMM, iLQR) from a warm MPC state. By default both run on the CPU device.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from learning.controllers import Controller
+from learning.networks import MEAS_DIM, STATE_DIM
+
+
+def _cpu():
+    return jax.devices("cpu")[0]
+
+
+def median_us(fn, args, n: int) -> float:
+    """Median wall time of fn(*args) in µs over n calls (after one warm-up call)."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    jax.block_until_ready(fn(*args))
+    times = np.empty(n)
+    for i in range(n):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times[i] = time.perf_counter() - t
+    return float(np.median(times) * 1e6)
+
+
+def controller_us(ctrl: Controller, n: int = 1000, device=None) -> float:
+    """Median µs of one jitted controller step (act_core) of one robot."""
+    device = _cpu() if device is None else device
+    with jax.default_device(device):
+        carry = ctrl.init(None, jnp.float32(0.0))  # (no env state needed)
+        args = (ctrl, carry, jnp.zeros(STATE_DIM), jnp.ones(MEAS_DIM), jnp.float32(0.3),
+                jnp.zeros(12), jnp.zeros(12))
+        args = jax.device_put(args, device)
+        fn = jax.jit(lambda c, *a: c.act_core(*a))
+        return median_us(fn, args, n)
+
+
+def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
+    """Median µs of jit(expert.replan) on one robot at q0, warm-started from one replan."""
+    device = _cpu() if device is None else device
+    with jax.default_device(device):
+        s = jax.jit(expert.env.reset)(jax.random.PRNGKey(0))
+        cmd = jnp.asarray(command, jnp.float32)
+        fn = jax.jit(expert.replan)
+        mpc, _ = fn(expert.blank(s, cmd), s, cmd)  # the cold first replan
+        return median_us(fn, (mpc, s, cmd), n)
+
+
+__all__ = ["controller_us", "expert_replan_us", "median_us"]

@@ -1,0 +1,223 @@
+"""Closed-loop evaluation: controllers, success / failure, push search, timing, CLI.
+
+CPU budget: four rollout graphs compile once each (an estimator controller with a
+record, batch 8 x 0.3 s, shared by the history, batched-vs-looped, recompile and
+push tests; the zero-torque and the expert rollouts of evaluate(), batch 2 x 0.5 s;
+the perturbation of the starts). Networks are tiny and randomly initialised."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from centroidal.gaits import get_gait
+from learning import actions, cli, networks, timing
+from learning import controllers as C
+from learning import evaluate as E
+from learning import push as PU
+from learning.normalize import Normalizer
+from mjx_solo import parallel
+
+H = 3  # measurement history of the tiny networks
+N_STEPS = 300  # 0.3 s rollouts of the shared graph
+
+
+def predictor(name, space="pd", seed=0, out_mean=None, zero_out=False):
+    net, d_in, d_out = networks.make_network(name, space, H, policy_hidden=(16, 16),
+                                             estimator_hidden=(16,))
+    v = networks.init_variables(net, d_in, jax.random.PRNGKey(seed))
+    if zero_out:  # output = out_norm.mean whatever the input
+        v = jax.tree_util.tree_map_with_path(
+            lambda p, a: jnp.zeros_like(a) if "out" in jax.tree_util.keystr(p) else a, v)
+    out = Normalizer.identity(d_out)
+    if out_mean is not None:
+        out = Normalizer(jnp.asarray(out_mean, jnp.float32), out.std * 0.01)
+    return networks.Predictor(net, v, Normalizer.identity(d_in), out)
+
+
+def record(s, meas, carry, tau):
+    return dict(meas=meas, hist=carry["hist"], tau=tau)
+
+
+@pytest.fixture(scope="module")
+def points(env):
+    # the trot's start at t = 0 (q0, all four feet in stance): the nominal's first point
+    return dict(t=np.zeros(1, np.float32), q=np.asarray(env.q0, np.float32)[None],
+                v=np.zeros((1, 18), np.float32), contact=np.ones((1, 4), np.float32))
+
+
+@pytest.fixture(scope="module")
+def shared(env, points):
+    """The estimator controller's rollout graph (batch 8, with records), one compile."""
+    starts = E.perturbed_starts(env, points, E.EvalConfig(episodes=8, seconds=0.3, scale=0.2))
+    fn = C.batched_rollout(env, N_STEPS, 10, parallel.batch_mesh(), record)
+    ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy"),
+                             estimator=predictor("estimator", seed=1))
+
+    def run(c, st):
+        return jax.device_get(fn(c, E._device_args(st, parallel.batch_mesh())))
+
+    return dict(fn=fn, run=run, ctrl=ctrl, starts=starts, out=run(ctrl, starts))
+
+
+def test_closed_loop_history_equals_measurement_history(shared):
+    log, rec = shared["out"]
+    assert rec["meas"].shape == (8, N_STEPS, 30) and log.q.shape == (8, N_STEPS // 10, 19)
+    np.testing.assert_array_equal(rec["hist"], networks.measurement_history(rec["meas"], H))
+    assert np.isfinite(log.q).all()
+    np.testing.assert_allclose(log.t[:, -1] - shared["starts"]["t0"], 0.3, atol=1e-5)
+
+
+def test_batched_equals_looped(shared):
+    log, rec = shared["out"]
+    ctrl = shared["ctrl"]
+    for i in (0, 5):  # episode i alone (8 copies) gives the batched row i
+        one = {k: np.repeat(np.asarray(a)[i:i + 1], 8, 0) for k, a in shared["starts"].items()}
+        log1, rec1 = shared["run"](ctrl, one)
+        np.testing.assert_allclose(log1.q[0], log.q[i], atol=1e-5)
+        np.testing.assert_allclose(log1.q[7], log.q[i], atol=1e-5)
+    # the unbatched controller on episode 3's recorded measurements gives its torques
+    def replay(meas, phase):
+        def step(carry, x):
+            tau, carry = ctrl.act_core(carry, jnp.zeros(43), x[0], x[1], x[0][6:18], x[0][18:])
+            return carry, tau
+        return jax.lax.scan(step, ctrl.init(None, 0.0), (meas, phase))[1]
+
+    period = get_gait("trot").period
+    t = shared["starts"]["t0"][3] + np.arange(N_STEPS) * 1e-3
+    taus = jax.jit(replay)(rec["meas"][3], jnp.asarray(np.mod(t, period) / period, jnp.float32))
+    np.testing.assert_allclose(taus, rec["tau"][3], atol=1e-4)
+
+
+def test_no_recompile_with_other_weights_and_starts(shared, env):
+    fn = shared["fn"]
+    assert C.batched_rollout(env, N_STEPS, 10, parallel.batch_mesh(), record) is fn
+    n = fn._cache_size()
+    other = shared["ctrl"].replace(policy=predictor("policy", seed=7))
+    starts = dict(shared["starts"], t0=shared["starts"]["t0"] + 0.05)
+    log, _ = shared["run"](other, starts)
+    assert fn._cache_size() == n
+    assert np.abs(log.q - shared["out"][0].q).max() > 1e-4  # other values did run
+
+
+def test_bisection_finds_a_synthetic_threshold():
+    thr = np.array([700.0, 1234.0, 2999.0, 400.0, 3100.0])
+    lo, hi, ok = PU.bisect(lambda f: f <= thr, 5, 500.0, 3000.0, 8)
+    res = 2500.0 / 2 ** 8
+    np.testing.assert_allclose(hi - lo, res)
+    inside = (thr >= 500) & (thr < 3000)
+    assert np.all((lo[inside] <= thr[inside]) & (thr[inside] < hi[inside]))
+    assert lo[3] == 500.0 and not ok[3]  # below the range: unverified bottom
+    assert hi[4] == 3000.0 and lo[4] == 3000.0 - res  # above: the top to the resolution
+    assert ok[[0, 1, 2, 4]].all()
+
+
+def test_push_search_and_push_is_one_ms_in_the_right_direction(shared, env):
+    # hold-pose PD controller: the policy outputs q0's joints whatever the input
+    hold = shared["ctrl"].replace(policy=predictor("policy", out_mean=env.q0[7:],
+                                                   zero_out=True))
+    cfg = PU.PushConfig(directions=8, episodes=1, push_time=0.1, after=0.2, iters=2)
+    run = lambda rows: shared["run"](hold, rows)[0]  # noqa: E731
+    r = PU.push_recovery(run, shared["starts"], cfg, env.dt)
+    assert r["max_impulse_ns"].shape == (8,) and r["direction_deg"][1] == 45.0
+    assert np.all((r["max_impulse_ns"] >= 0.5) & (r["max_impulse_ns"] <= 3.0))
+    assert set(np.round(r["force_n"], 3)) <= {500.0, 1125.0, 1750.0, 2375.0}
+    # a 3000 N push for 1 ms changes the base velocity by about 3 N s / mass
+    rows = PU.push_starts(shared["starts"], cfg)
+    pushed = run(PU.with_force(rows, np.full(8, 3000.0)))
+    free = run(PU.with_force(rows, np.zeros(8)))
+    k = 10  # the row logged at t0 + 0.11 s, 10 ms after the push
+    dv = pushed.v[:, k, :2] - free.v[:, k, :2]
+    np.testing.assert_allclose(dv, rows["direction"] * 3.0 / env.mass, atol=0.35 * 3 / env.mass)
+    np.testing.assert_allclose(pushed.v[:, 8], free.v[:, 8], atol=1e-5)  # none before
+
+
+def test_zero_torque_fails_and_expert_succeeds(env, points):
+    cfg = E.EvalConfig(gait="trot", episodes=2, seconds=0.5, scale=0.2)
+    zero = C.make_controller(env, "trot", "zero")
+    res = E.evaluate(env, {"zero": zero}, cfg, points=points, progress=lambda s: None)
+    assert res["starts"]["valid"].all()
+    m = res["metrics"]
+    assert (m["zero"]["min_height"] < 0.15).all()  # it does collapse within 0.5 s
+    assert res["zero"]["success_rate"] == 0.0 and res["zero"]["velocity_error"] is None
+    assert res["expert"]["success_rate"] == 1.0
+    assert (m["expert"]["min_height"] > 0.15).all()
+    assert 0.0 < res["expert"]["v_forward"] < 0.8 and res["expert"]["velocity_error"] < 0.5
+
+
+def test_pd_and_structured_policies_give_the_known_torque(env):
+    rng = np.random.default_rng(0)
+    q, v = rng.normal(0, 0.3, 12).astype(np.float32), rng.normal(0, 1, 12).astype(np.float32)
+    tau = rng.uniform(-2, 2, 12).astype(np.float32)
+    target = actions.pd_target(tau, q, v)
+    pol = predictor("policy", out_mean=target, zero_out=True)
+    c = C.make_controller(env, "trot", "state", "pd", policy=pol)
+    carry = c.init(None, 0.0)
+    got, _ = jax.jit(C.Controller.act_core)(c, carry, jnp.zeros(43), jnp.zeros(30), 0.2, q, v)
+    np.testing.assert_allclose(got, tau, atol=1e-4)
+    g = get_gait("trot")
+    tff, qd, vd = (rng.normal(0, s, 12).astype(np.float32) for s in (0.5, 0.3, 1.0))
+    c = C.make_controller(env, "trot", "state", "structured",
+                          policy=predictor("policy", "structured",
+                                           out_mean=np.concatenate([tff, qd, vd]), zero_out=True))
+    got, _ = c.act_core(c.init(None, 0.0), jnp.zeros(43), jnp.zeros(30), 0.2, q, v)
+    want = np.clip(tff + g.kp * (qd - q) + g.kd * (vd - v), -env.torque_limit, env.torque_limit)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_end_to_end_step_and_timing(env):
+    c = C.make_controller(env, "trot", "end_to_end", "pd", end_to_end=predictor("end_to_end"))
+    assert c.n_hist == H
+    us = timing.controller_us(c, n=20)
+    assert 0 < us < 1e5
+
+
+def test_bad_inputs_raise(env, tmp_path):
+    pol, est = predictor("policy"), predictor("estimator")
+    with pytest.raises(ValueError, match="unknown gait"):
+        C.make_controller(env, "hop", "state", policy=pol)
+    with pytest.raises(ValueError, match="unknown controller kind"):
+        C.make_controller(env, "trot", "mpc", policy=pol)
+    with pytest.raises(ValueError, match="maps 44 -> 12, but a structured"):
+        C.make_controller(env, "trot", "state", "structured", policy=pol)
+    with pytest.raises(ValueError, match="policy network maps 91 -> 43"):
+        C.make_controller(env, "trot", "state", policy=est)
+    with pytest.raises(ValueError, match="is it a state policy"):
+        C.make_controller(env, "trot", "end_to_end", end_to_end=pol)
+    with pytest.raises(ValueError, match="needs an estimator"):
+        C.make_controller(env, "trot", "estimator", policy=pol)
+    with pytest.raises(ValueError, match="multiple of 0.05"):
+        E.EvalConfig(seconds=0.33).resolved()
+    with pytest.raises(ValueError, match="unknown gait"):
+        E.EvalConfig(gait="hop").resolved()
+    with pytest.raises(ValueError, match="force_range"):
+        PU.PushConfig(force_range=(3000.0, 500.0)).validate()
+    with pytest.raises(SystemExit, match="no such training run.*finished"):
+        cli.load_network(tmp_path / "missing", "policy")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text("{not json")
+    (tmp_path / "bad" / "normalizers.json").write_text("{}")
+    with pytest.raises(SystemExit, match="damaged: retrain"):
+        cli.load_network(tmp_path / "bad", "policy")
+    with pytest.raises(SystemExit, match="unknown gait 'hop'"):
+        cli.main(["evaluate", "--gait", "hop", "--policy", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--estimator needs --policy"):
+        cli.build_controllers(env, "trot", estimator=str(tmp_path))
+
+
+def test_merge_rows_keeps_other_keys(tmp_path):
+    cli.merge_rows("eval_success", [dict(gait="trot", input="state", success_rate=1.0,
+                                         device=_dev())], ("gait", "input"),
+                   tmp_path)
+    cli.merge_rows("eval_success", [dict(gait="jump", input="state", success_rate=0.5,
+                                         device=_dev())], ("gait", "input"), tmp_path)
+    rows = json.loads((tmp_path / "eval_success.json").read_text())["rows"]
+    assert sorted(r["gait"] for r in rows) == ["jump", "trot"]
+
+
+def _dev():
+    from experiments.results_io import device_name
+
+    return device_name()
