@@ -162,9 +162,10 @@ def cmd_evaluate(a) -> None:
             time_rows.append(dict(what=f"{name} {c.action_space} action", gait=a.gait,
                                   device=cpu, us_per_call=us))
             print(f"[timing] {time_rows[-1]}")
-        us = timing.expert_replan_us(MPC.Expert(env, a.gait), cfg.command)
-        time_rows.append(dict(what="nmpc replan", gait=a.gait, device=cpu, us_per_call=us))
-        print(f"[timing] {time_rows[-1]}")
+        if not a.no_expert:
+            us = timing.expert_replan_us(MPC.Expert(env, a.gait), cfg.command)
+            time_rows.append(dict(what="nmpc replan", gait=a.gait, device=cpu, us_per_call=us))
+            print(f"[timing] {time_rows[-1]}")
     for r in rows:
         print(json.dumps(r))
     if a.write:
@@ -202,7 +203,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--seconds", type=float, default=10.0)
     e.add_argument("--scale", type=float, default=1.0, help="x the collection scales")
     e.add_argument("--seed", type=int, default=12345)
-    e.add_argument("--no-expert", action="store_true")
+    e.add_argument("--no-expert", action="store_true",
+                   help="skip the expert (its rollouts and its replan timing)")
     e.add_argument("--push", action="store_true", help="push recovery search")
     e.add_argument("--push-episodes", type=int, default=1, help="starts per direction")
     e.add_argument("--push-iters", type=int, default=6)

@@ -48,8 +48,7 @@ class Controller:
     period: float = struct.field(pytree_node=False)  # gait period T [s]
     action_space: str = struct.field(pytree_node=False, default="torque")
     n_hist: int = struct.field(pytree_node=False, default=1)
-    pd_gains: actions.PDGains = struct.field(pytree_node=False, default=actions.PDGains())
-    tracking: actions.PDGains | None = struct.field(pytree_node=False, default=None)
+    gains: jax.Array | None = None  # (4,) [kp, kd] of eq. 4 (pd), [kp, kd] of eq. 3
     policy: Predictor | None = None
     estimator: Predictor | None = None
     end_to_end: Predictor | None = None
@@ -85,10 +84,24 @@ class Controller:
                 est, a = carry["estimate"], networks.apply(self.end_to_end, x)
             carry = dict(hist=hist, first=jnp.array(False), estimate=est)
             q_j, v_j = meas[6:18], meas[18:30]
+        g = self.gains
         tau = actions.action_to_torque(self.action_space, a, q_j, v_j,
                                        torque_limit=self.env.torque_limit,
-                                       pd_gains=self.pd_gains, tracking_gains=self.tracking)
+                                       pd_gains=actions.PDGains(g[0], g[1]),
+                                       tracking_gains=actions.PDGains(g[2], g[3]))
         return tau, carry
+
+
+def with_gains(ctrl: Controller, pd: actions.PDGains | None = None,
+               tracking: actions.PDGains | None = None) -> Controller:
+    """ctrl with other eq. 4 (pd) and / or eq. 3 (structured) gains, e.g. PDGains(0, 0):
+    zero torque from a pd controller, in the same compiled rollout."""
+    g = ctrl.gains
+    if pd is not None:
+        g = g.at[0:2].set(jnp.array([pd.kp, pd.kd], jnp.float32))
+    if tracking is not None:
+        g = g.at[2:4].set(jnp.array([tracking.kp, tracking.kd], jnp.float32))
+    return ctrl.replace(gains=g)
 
 
 def _io(p: Predictor) -> tuple[int, int]:
@@ -116,13 +129,15 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
                     policy=None, estimator=None, end_to_end=None,
                     pd_gains: actions.PDGains = actions.PDGains()) -> Controller:
     """A controller of `kind` for `gait` (its period, and its eq. 3 kp, kd for the
-    structured space), checking the networks' input/output widths against the mode."""
+    structured space), checking the networks' input/output widths against the mode.
+    The gains are values (Controller.gains), not compiled in: with_gains gives another
+    controller of the same compiled rollout."""
     g = get_gait(gait)
     if kind not in KINDS:
         raise ValueError(f"unknown controller kind {kind!r}; valid ones are {list(KINDS)}")
     na = actions.action_dim(action_space)
-    c = Controller(env, kind, g.period, action_space, 1, pd_gains,
-                   actions.PDGains(g.kp, g.kd))
+    c = Controller(env, kind, g.period, action_space, 1,
+                   jnp.array([pd_gains.kp, pd_gains.kd, g.kp, g.kd], jnp.float32))
     if kind in ("state", "estimator"):
         if policy is None:
             raise ValueError(f"the {kind!r} controller needs a policy network")
@@ -217,4 +232,4 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
 
 
 __all__ = ["Controller", "KINDS", "Log", "batched_rollout", "make_controller", "n_hist_of",
-           "rollout", "start_state"]
+           "rollout", "start_state", "with_gains"]

@@ -119,12 +119,14 @@ def _device_args(starts: dict, mesh):
 
 
 def run_controller(ctrl: Controller, starts: dict, seconds: float, log_every: int = 10,
-                   mesh=None) -> Log:
-    """Log (N, S, ...) of the controller from the starts (numpy on return)."""
+                   mesh=None, record=None):
+    """Log (N, S, ...) of the controller from the starts (numpy on return); with a
+    record function (controllers.rollout), (Log, records (N, steps, ...))."""
     mesh = parallel.batch_mesh() if mesh is None else mesh
     parallel.check_divisible(len(starts["t0"]), mesh)
-    fn = batched_rollout(ctrl.env, int(round(seconds / ctrl.env.dt)), log_every, mesh)
-    return jax.device_get(fn(ctrl, _device_args(starts, mesh))[0])
+    fn = batched_rollout(ctrl.env, int(round(seconds / ctrl.env.dt)), log_every, mesh, record)
+    log, recs = jax.device_get(fn(ctrl, _device_args(starts, mesh)))
+    return log if record is None else (log, recs)
 
 
 @functools.lru_cache(maxsize=8)
@@ -187,11 +189,12 @@ def summarize(m: dict, valid, expert: dict | None = None) -> dict:
 
 def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
              points: dict | None = None, with_expert: bool = True, mesh=None,
-             progress=print) -> dict:
+             progress=print, record=None) -> dict:
     """Run every controller (name -> Controller) and, if with_expert, the expert from
     the same starts. Returns {"starts", "expert": summary | None, name: summary, ...,
-    "metrics": {name: episode_metrics}}. points: nominal start points (default
-    nominal_points(env, cfg.gait))."""
+    "metrics": {name: episode_metrics}, "logs": {name: Log}, "records": {name: ...}}.
+    points: nominal start points (default nominal_points(env, cfg.gait)); record: see
+    controllers.rollout (records of the learned controllers)."""
     cfg = cfg.resolved()
     mesh = parallel.batch_mesh() if mesh is None else mesh
     parallel.check_divisible(cfg.episodes, mesh)
@@ -203,16 +206,20 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
         progress(f"[eval] nominal {cfg.gait} trajectory (start points)")
         points = nominal_points(env, cfg.gait, mesh)
     starts = perturbed_starts(env, points, cfg)
-    out, metrics = dict(starts=starts, expert=None), {}
+    out, metrics = dict(starts=starts, expert=None, logs={}, records={}), {}
     if expert is not None:
         progress(f"[eval] expert: {cfg.episodes} episodes x {cfg.seconds} s")
-        log = run_expert(expert, starts, cfg.seconds, cfg.command, cfg.log_every, mesh)
+        log = out["logs"]["expert"] = run_expert(expert, starts, cfg.seconds, cfg.command,
+                                                 cfg.log_every, mesh)
         metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         out["expert"] = summarize(metrics["expert"], starts["valid"])
         progress(f"[eval] expert: {out['expert']}")
     for name, c in controllers.items():
         progress(f"[eval] {name}: {cfg.episodes} episodes x {cfg.seconds} s")
-        log = run_controller(c, starts, cfg.seconds, cfg.log_every, mesh)
+        log = run_controller(c, starts, cfg.seconds, cfg.log_every, mesh, record)
+        if record is not None:
+            log, out["records"][name] = log
+        out["logs"][name] = log
         metrics[name] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"))
         progress(f"[eval] {name}: {out[name]}")

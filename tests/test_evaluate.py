@@ -1,9 +1,10 @@
 """Closed-loop evaluation: controllers, success / failure, push search, timing, CLI.
 
-CPU budget: four rollout graphs compile once each (an estimator controller with a
-record, batch 8 x 0.3 s, shared by the history, batched-vs-looped, recompile and
-push tests; the zero-torque and the expert rollouts of evaluate(), batch 2 x 0.5 s;
-the perturbation of the starts). Networks are tiny and randomly initialised."""
+CPU budget: three graphs compile once each, all in the `shared` fixture's evaluate()
+of 8 episodes x 0.3 s: the perturbation of the starts, the estimator controller's
+rollout (with records; zero PD gains give the zero-torque run in the same graph, and
+the history, batched-vs-looped, recompile and push tests reuse it) and the expert's
+rollout. Networks are tiny and randomly initialised."""
 
 import json
 
@@ -50,16 +51,23 @@ def points(env):
 
 @pytest.fixture(scope="module")
 def shared(env, points):
-    """The estimator controller's rollout graph (batch 8, with records), one compile."""
-    starts = E.perturbed_starts(env, points, E.EvalConfig(episodes=8, seconds=0.3, scale=0.2))
-    fn = C.batched_rollout(env, N_STEPS, 10, parallel.batch_mesh(), record)
+    """One evaluate() of 8 episodes x 0.3 s: an estimator controller with records, the
+    same controller with zero PD gains (zero torque: the same compiled rollout) and the
+    expert. The estimator graph is then reused by the history, batched-vs-looped,
+    recompile and push tests."""
+    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=0.2)
     ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy"),
                              estimator=predictor("estimator", seed=1))
+    zero = C.with_gains(ctrl, pd=actions.PDGains(0.0, 0.0))
+    res = E.evaluate(env, {"est": ctrl, "zero": zero}, cfg, points=points,
+                     progress=lambda s: None, record=record)
 
     def run(c, st):
-        return jax.device_get(fn(c, E._device_args(st, parallel.batch_mesh())))
+        return E.run_controller(c, st, 0.3, record=record)
 
-    return dict(fn=fn, run=run, ctrl=ctrl, starts=starts, out=run(ctrl, starts))
+    fn = C.batched_rollout(env, N_STEPS, 10, parallel.batch_mesh(), record)
+    return dict(fn=fn, run=run, ctrl=ctrl, starts=res["starts"], res=res,
+                out=(res["logs"]["est"], res["records"]["est"]))
 
 
 def test_closed_loop_history_equals_measurement_history(shared):
@@ -134,17 +142,22 @@ def test_push_search_and_push_is_one_ms_in_the_right_direction(shared, env):
     np.testing.assert_allclose(pushed.v[:, 8], free.v[:, 8], atol=1e-5)  # none before
 
 
-def test_zero_torque_fails_and_expert_succeeds(env, points):
-    cfg = E.EvalConfig(gait="trot", episodes=2, seconds=0.5, scale=0.2)
-    zero = C.make_controller(env, "trot", "zero")
-    res = E.evaluate(env, {"zero": zero}, cfg, points=points, progress=lambda s: None)
-    assert res["starts"]["valid"].all()
+def test_zero_torque_fails_and_expert_succeeds(shared, env):
+    res = shared["res"]
+    assert res["starts"]["valid"].all() and res["zero"]["n"] == 8
     m = res["metrics"]
-    assert (m["zero"]["min_height"] < 0.15).all()  # it does collapse within 0.5 s
+    assert np.abs(res["records"]["zero"]["tau"]).max() == 0.0
+    assert (m["zero"]["min_height"] < 0.15).all()  # it does collapse within 0.3 s
     assert res["zero"]["success_rate"] == 0.0 and res["zero"]["velocity_error"] is None
     assert res["expert"]["success_rate"] == 1.0
     assert (m["expert"]["min_height"] > 0.15).all()
     assert 0.0 < res["expert"]["v_forward"] < 0.8 and res["expert"]["velocity_error"] < 0.5
+    assert res["logs"]["expert"].q.shape == res["logs"]["zero"].q.shape == (8, 30, 19)
+    # the zero-torque kind itself
+    z = C.make_controller(env, "trot", "zero")
+    tau, _ = z.act_core(z.init(None, 0.0), jnp.ones(43), jnp.ones(30), 0.1, jnp.ones(12),
+                        jnp.ones(12))
+    assert np.all(np.asarray(tau) == 0)
 
 
 def test_pd_and_structured_policies_give_the_known_torque(env):
