@@ -87,7 +87,31 @@ def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None)
             old = []
     new = {tuple(r.get(k) for k in keys) for r in rows}
     kept = [r for r in old if r.get("device") == dev and tuple(r.get(k) for k in keys) not in new]
-    return results_io.write_results(name, kept + rows, out_dir)
+    return results_io.write_results(name, kept + rows, Path(out_dir) if out_dir else None)
+
+
+def nominal_points(env, gait: str, path) -> dict:
+    """The gait's nominal start points, read from the .npz `path` if it exists (and was
+    written for this gait), else computed (evaluate.nominal_points) and saved there."""
+    import numpy as np
+
+    from learning import evaluate as E
+
+    path = Path(path)
+    if path.exists():
+        try:
+            with np.load(path) as z:
+                pts = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as e:
+            _fail(f"--points {path}: unreadable ({e}); delete it to recompute")
+        if str(pts.pop("gait", "")) != gait or set(pts) != {"t", "q", "v", "contact"}:
+            _fail(f"--points {path} was not written for gait {gait!r}; use another file")
+        return pts
+    print(f"[eval] nominal {gait} trajectory -> {path}")
+    pts = E.nominal_points(env, gait)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, gait=np.array(gait), **pts)
+    return pts
 
 
 def cmd_train(a) -> None:
@@ -114,8 +138,8 @@ def cmd_train(a) -> None:
 
 
 def cmd_evaluate(a) -> None:
-    from centroidal import mpc as MPC
     from experiments.results_io import device_name
+    from learning import evaluate as E
     from learning import push as PU
     from learning import timing
     from learning.evaluate import EvalConfig, evaluate
@@ -128,14 +152,17 @@ def cmd_evaluate(a) -> None:
         _fail(str(e))
     env = SoloEnv()
     ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end)
+    points = nominal_points(env, a.gait, a.points) if a.points else None
     try:
-        res = evaluate(env, ctrls, cfg, with_expert=not a.no_expert)
+        res = evaluate(env, ctrls, cfg, points=points, with_expert=not a.no_expert)
     except ValueError as e:
         _fail(str(e))
     dev = device_name()
+    run = dict(device=dev, seconds=cfg.seconds, scale=cfg.scale, seed=cfg.seed,
+               command_v=cfg.velocity)
     rows = [] if res["expert"] is None else [
-        dict(gait=a.gait, action_space="nmpc", input="expert", device=dev, **res["expert"])]
-    rows += [dict(gait=a.gait, action_space=c.action_space, input=name, device=dev, **res[name])
+        dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
+    rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name])
              for name, c in ctrls.items()]
     push_rows, time_rows = [], []
     if a.push:
@@ -143,7 +170,7 @@ def cmd_evaluate(a) -> None:
         runners = {name: (c.action_space, PU.controller_runner(c, pcfg)) for name, c in
                    ctrls.items()}
         if a.push_expert:
-            runners["expert"] = ("nmpc", PU.expert_runner(MPC.Expert(env, a.gait),
+            runners["expert"] = ("nmpc", PU.expert_runner(E.expert_for(env, a.gait),
                                                           cfg.command, pcfg))
         for name, (space, run) in runners.items():
             print(f"[push] {name}: {pcfg.directions} directions x {pcfg.episodes} episodes")
@@ -163,7 +190,7 @@ def cmd_evaluate(a) -> None:
                                   device=cpu, us_per_call=us))
             print(f"[timing] {time_rows[-1]}")
         if not a.no_expert:
-            us = timing.expert_replan_us(MPC.Expert(env, a.gait), cfg.command)
+            us = timing.expert_replan_us(E.expert_for(env, a.gait), cfg.command)
             time_rows.append(dict(what="nmpc replan", gait=a.gait, device=cpu, us_per_call=us))
             print(f"[timing] {time_rows[-1]}")
     for r in rows:
@@ -203,6 +230,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--seconds", type=float, default=10.0)
     e.add_argument("--scale", type=float, default=1.0, help="x the collection scales")
     e.add_argument("--seed", type=int, default=12345)
+    e.add_argument("--points", default=None,
+                   help=".npz cache of the nominal start points (written if missing)")
     e.add_argument("--no-expert", action="store_true",
                    help="skip the expert (its rollouts and its replan timing)")
     e.add_argument("--push", action="store_true", help="push recovery search")

@@ -43,6 +43,10 @@ KINDS = ("zero", "state", "estimator", "end_to_end")
 
 @struct.dataclass
 class Controller:
+    """Static: env, kind, period, action space, n_hist (compiled in). Values (pytree
+    leaves, changing them does not recompile): gains and the networks' weights.
+    Build with make_controller."""
+
     env: SoloEnv = struct.field(pytree_node=False)
     kind: str = struct.field(pytree_node=False)
     period: float = struct.field(pytree_node=False)  # gait period T [s]

@@ -84,6 +84,12 @@ def kinematics(env: SoloEnv) -> K.Kinematics:
 
 
 @functools.lru_cache(maxsize=8)
+def expert_for(env: SoloEnv, gait: str) -> MPC.Expert:
+    """One Expert per (environment, gait), so its compiled rollouts are reused."""
+    return MPC.Expert(env, gait)
+
+
+@functools.lru_cache(maxsize=8)
 def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
     def one(key, q, v, contact, factor):
         k_p, k_env = jax.random.split(key)
@@ -201,7 +207,7 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
     for name, c in controllers.items():
         if abs(c.period - get_gait(cfg.gait).period) > 1e-9:
             raise ValueError(f"controller {name!r} was built for another gait's period")
-    expert = MPC.Expert(env, cfg.gait) if with_expert else None
+    expert = expert_for(env, cfg.gait) if with_expert else None
     if points is None:
         progress(f"[eval] nominal {cfg.gait} trajectory (start points)")
         points = nominal_points(env, cfg.gait, mesh)
@@ -227,5 +233,6 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
     return out
 
 
-__all__ = ["EvalConfig", "episode_metrics", "evaluate", "expert_rollout", "nominal_points",
+__all__ = ["EvalConfig", "episode_metrics", "evaluate", "expert_for", "expert_rollout",
+           "nominal_points",
            "perturbed_starts", "run_controller", "run_expert", "summarize"]

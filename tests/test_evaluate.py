@@ -99,6 +99,17 @@ def test_batched_equals_looped(shared):
     np.testing.assert_allclose(taus, rec["tau"][3], atol=1e-4)
 
 
+def test_evaluate_again_with_other_values_does_not_recompile(shared, env, points):
+    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=0.3, seed=5)
+    fn_e = E.expert_rollout(E.expert_for(env, "trot"), 6, 10, parallel.batch_mesh())
+    sizes = (fn_e._cache_size(), shared["fn"]._cache_size())
+    other = shared["ctrl"].replace(estimator=predictor("estimator", seed=9))
+    res = E.evaluate(env, {"est": other}, cfg, points=points, progress=lambda s: None,
+                     record=record)
+    assert (fn_e._cache_size(), shared["fn"]._cache_size()) == sizes == (1, 1)
+    assert np.abs(res["starts"]["q"] - shared["starts"]["q"]).max() > 1e-3
+
+
 def test_no_recompile_with_other_weights_and_starts(shared, env):
     fn = shared["fn"]
     assert C.batched_rollout(env, N_STEPS, 10, parallel.batch_mesh(), record) is fn
