@@ -39,7 +39,7 @@ class ExpertConfig:
     gait: str = "trot"
     delay_ms: int = 0  # solve delay: the old plan runs this long after a replan starts
     ilqr: ilqr.ILQRConfig = field(default_factory=lambda: ilqr.ILQRConfig(max_iters=10))
-    weights: W.KinematicWeights = field(default_factory=W.KinematicWeights)
+    weights: W.KinematicWeights | None = None  # None: W.default_weights(gait)
     centroidal: dict = field(default_factory=dict)  # overrides of ocp.default_config
     gait_overrides: dict = field(default_factory=dict)  # overrides of get_gait
 
@@ -91,7 +91,8 @@ class Expert:
         self.kin = K.Kinematics.from_env(env)
         self.ctl = wbc.WholeBodyController(env.mj_model, self.kin, self.gait.kp, self.gait.kd,
                                            env.torque_limit)
-        self.problem = W.make_problem(self.kin, config.weights)
+        self.weights = config.weights or W.default_weights(config.gait)
+        self.problem = W.make_problem(self.kin, self.weights)
         self.n_kin = self.gait.n_kinematic_knots
         steps = KNOT_DT / env.dt
         if abs(steps - round(steps)) > 1e-6:
@@ -156,8 +157,10 @@ class Expert:
     def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
         """Warm-started replan at the state's time (cold if mpc.cold); returns the new
         MPC state (whose plan is the new one) and the plan that ran before it (for the
-        solve delay)."""
-        u_init = jnp.concatenate([mpc.u[1:], mpc.u[-1:]])
+        solve delay). The previous accelerations are shifted by one knot when a knot
+        has passed since the last solve (not for a re-solve at the same time)."""
+        moved = state.t - mpc.t > 0.5 * KNOT_DT
+        u_init = jnp.where(moved, jnp.concatenate([mpc.u[1:], mpc.u[-1:]]), mpc.u)
         new = self._solve(state, command, mpc.centroidal, u_init, mpc.cold)
         old = jax.tree.map(lambda n, o: jnp.where(mpc.cold, n, o), new.plan, mpc.plan)
         return new, old

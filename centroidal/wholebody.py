@@ -24,6 +24,13 @@ the foot tracking, the planned swing feet stayed within 1 cm of the floor and in
 closed loop the hind feet dragged (measured friction force about 1 N through most of
 each swing, and the trot ran at 0.34 m/s instead of 0.5). At 1e-4 the plans become
 jerky and the closed-loop trot fell after 1.6 s.
+Jump: base vertical acceleration weight 1000 -> 0.01 (default_weights). At 1000 the
+push-off's vertical acceleration (about 20 m/s^2) costs 4e5 per knot against 500 for
+missing the planned CoM velocity by 1 m/s: from standing at t = 0.5 s the centroidal
+plan asked for a take-off CoM velocity of 1.16 m/s and the kinematic plan kept the
+base at vz = 0.00 (1: 0.68, 0.01: 1.06 m/s). In closed loop the joint PD then pulled
+the legs back to the unextended plan (0.26 rad error, half the feedforward torque
+cancelled): the robot left the ground at 0.52 m/s instead of 1.16 and fell.
 """
 
 from __future__ import annotations
@@ -62,6 +69,15 @@ class KinematicWeights:
 
     def control(self) -> np.ndarray:
         return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
+
+
+_JUMP = KinematicWeights(acc_base_lin=(0.0, 0.0, 0.01))
+_GAIT_WEIGHTS = {"jump": _JUMP}
+
+
+def default_weights(gait: str) -> KinematicWeights:
+    """The gait's kinematic weights (public trot values unless noted above)."""
+    return _GAIT_WEIGHTS.get(gait, KinematicWeights())
 
 
 @pytree.dataclass
