@@ -5,10 +5,12 @@
 1. Nominal: the expert runs from q0 with the gait's command; its state at every replan
    time in [skip_s, skip_s + nominal_s) is a start point (with the planned contacts).
 2. Rollout r starts at point (r // per_point) mod n_points, perturbed by eq. 6-7 with
-   key fold_in(seed, r) (learning.perturb, scales x `scale`), the expert cold-started
-   there and run for episode_s; every 1 ms step is recorded (learning.schema). A rollout
-   whose start is invalid (a foot more than 2 mm in the floor) or that fails
-   (SoloEnv.failure, sticky) is dropped whole and counted.
+   key fold_in(seed, r) (learning.perturb, scales x `scale`; the feet in contact are
+   the planned stance feet and any foot within contact_tol of the floor), the expert
+   cold-started there and run for episode_s; every 1 ms step is recorded
+   (learning.schema). A rollout whose start is invalid (a foot pushed more than 2 mm
+   deeper into the floor) or that fails (SoloEnv.failure, sticky) is dropped whole and
+   counted.
 3. Rollouts run `batch` at a time, vmapped and split over all local devices; each batch
    is one shard (learning.store): atomic, checksummed, resumable, deterministic.
 """
@@ -29,6 +31,7 @@ from centroidal import mpc as MPC
 from centroidal.gaits import get_gait
 from learning import actions, store
 from learning import perturb as P
+from mjx_solo import constants as C
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv
 
@@ -45,12 +48,13 @@ class CollectConfig:
     nominal_s: float = 2.0  # span of the nominal trajectory whose replan times are starts
     per_point: int = 2  # perturbed starts per replanning point
     episode_s: float = 3.0  # length of each rollout
-    scale: float = 1.0  # multiplier of the perturbation scales
+    scale: float = 0.1  # multiplier of the public perturbation scales (see README)
     scales: P.PerturbScales | None = None  # None: the gait's public scales
     batch: int = 64  # rollouts per jitted call and per shard (multiple of the devices)
     seed: int = 0
     pd_gains: actions.PDGains = field(default_factory=actions.PDGains)
     expert: MPC.ExpertConfig | None = None  # None: ExpertConfig(gait)
+    contact_tol: float = 5e-3  # m: a foot this close to the floor counts as in contact
 
     def resolved(self) -> CollectConfig:
         c = self
@@ -141,10 +145,12 @@ class Collector:
         """One rollout from q (+) scale * perturbation: (records (T, ...), failed by the
         end of each replan period (R,), start_ok (), planned contacts (R, 4))."""
         k_p, k_env = jax.random.split(key)
+        near = (self.kin.feet_pos(q)[:, 2] - C.FOOT_RADIUS) < self.config.contact_tol
+        contact = jnp.maximum(contact, near.astype(contact.dtype))
         _, _, d_c = P.perturb(self.kin, k_p, q, v, contact, self.scales)
         d_c = scale * d_c
         q1, v1 = K.integrate(q, d_c[:18]), v + d_c[18:]
-        start_ok = P.foot_clearance(self.kin, q1) > -2e-3
+        start_ok = P.valid_start(self.kin, q, q1)
         s = self.env.reset(k_env, q=q1, v=v1).replace(t=t0)
         mpc = self.expert.blank(s, self.command)
         _, _, traj = self.expert.rollout(s, mpc, self.command, self.n_replans, 50,

@@ -107,5 +107,14 @@ def foot_clearance(kin: K.Kinematics, q):
     return (kin.feet_pos(q)[:, 2] - C.FOOT_RADIUS).min()
 
 
-__all__ = ["PUBLIC_SCALES", "PerturbScales", "constraint_matrix", "foot_clearance",
+def valid_start(kin: K.Kinematics, q, q_perturbed, tol: float = 2e-3):
+    """() bool: no foot of q_perturbed is more than tol deeper in the floor than it
+    was at q (stance feet rest a few mm in MJX's soft floor, so an absolute clearance
+    test would reject unperturbed states)."""
+    before = kin.feet_pos(q)[:, 2] - C.FOOT_RADIUS
+    after = kin.feet_pos(q_perturbed)[:, 2] - C.FOOT_RADIUS
+    return (after >= jnp.minimum(before, 0.0) - tol).all()
+
+
+__all__ = ["PUBLIC_SCALES", "PerturbScales", "constraint_matrix", "foot_clearance", "valid_start",
            "perturb", "project", "public_scales"]
