@@ -26,12 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from centroidal import kinematics as K
 from centroidal import mpc as MPC
 from centroidal.gaits import get_gait
 from learning import actions, store
 from learning import perturb as P
-from mjx_solo import constants as C
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv
 
@@ -145,12 +143,8 @@ class Collector:
         """One rollout from q (+) scale * perturbation: (records (T, ...), failed by the
         end of each replan period (R,), start_ok (), planned contacts (R, 4))."""
         k_p, k_env = jax.random.split(key)
-        near = (self.kin.feet_pos(q)[:, 2] - C.FOOT_RADIUS) < self.config.contact_tol
-        contact = jnp.maximum(contact, near.astype(contact.dtype))
-        _, _, d_c = P.perturb(self.kin, k_p, q, v, contact, self.scales)
-        d_c = scale * d_c
-        q1, v1 = K.integrate(q, d_c[:18]), v + d_c[18:]
-        start_ok = P.valid_start(self.kin, q, q1)
+        q1, v1, start_ok = P.perturbed_start(self.kin, k_p, q, v, contact, self.scales, scale,
+                                             self.config.contact_tol)
         s = self.env.reset(k_env, q=q1, v=v1).replace(t=t0)
         mpc = self.expert.blank(s, self.command)
         _, _, traj = self.expert.rollout(s, mpc, self.command, self.n_replans, 50,

@@ -93,9 +93,7 @@ def expert_for(env: SoloEnv, gait: str) -> MPC.Expert:
 def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
     def one(key, q, v, contact, factor):
         k_p, k_env = jax.random.split(key)
-        _, _, d_c = P.perturb(kin, k_p, q, v, contact, scales)
-        q1 = K.integrate(q, factor * d_c[:18])
-        return k_env, q1, v + factor * d_c[18:], P.foot_clearance(kin, q1) > -2e-3
+        return (k_env, *P.perturbed_start(kin, k_p, q, v, contact, scales, factor))
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None)))
 
 

@@ -116,5 +116,20 @@ def valid_start(kin: K.Kinematics, q, q_perturbed, tol: float = 2e-3):
     return (after >= jnp.minimum(before, 0.0) - tol).all()
 
 
+def perturbed_start(kin: K.Kinematics, key, q, v, contact, scales: PerturbScales,
+                    factor=1.0, contact_tol: float = 5e-3):
+    """A start for a rollout: (q (+) factor dq_c (19,), v + factor dv_c (18,), valid ()).
+
+    The feet held fixed are the planned stance feet (contact (4,)) and any foot within
+    contact_tol of the floor; factor (traced) scales the projected perturbation;
+    valid is valid_start of the result."""
+    near = (kin.feet_pos(q)[:, 2] - C.FOOT_RADIUS) < contact_tol
+    contact = jnp.maximum(jnp.asarray(contact, q.dtype), near.astype(q.dtype))
+    _, _, d_c = perturb(kin, key, q, v, contact, scales)
+    q1 = K.integrate(q, factor * d_c[:18])
+    return q1, v + factor * d_c[18:], valid_start(kin, q, q1)
+
+
 __all__ = ["PUBLIC_SCALES", "PerturbScales", "constraint_matrix", "foot_clearance", "valid_start",
-           "perturb", "project", "public_scales"]
+           "perturb", "perturbed_start", "project",
+           "public_scales"]
