@@ -31,6 +31,12 @@ plan asked for a take-off CoM velocity of 1.16 m/s and the kinematic plan kept t
 base at vz = 0.00 (1: 0.68, 0.01: 1.06 m/s). In closed loop the joint PD then pulled
 the legs back to the unextended plan (0.26 rad error, half the feedforward torque
 cancelled): the robot left the ground at 0.52 m/s instead of 1.16 and fell.
+Jump: foot weight 1e4 -> 1e5. With semi-implicit Euler on 0.05 s knots, the knot
+velocity of the push-off's last stance interval (1.1 m/s) times dt overstates the
+base displacement (true mean about 0.75 m/s): at 1e4 the plan lifted its stance feet
+about 3 cm by the lift-off knot and extended the joints at half the measured rate
+(knee 4.0 against 8.6 rad/s), and the joint PD braked the push-off. Take-off in
+closed loop: 0.79 m/s at 1e4, 0.89 at 1e5, 0.94 at 1e6 (planned 1.12).
 """
 
 from __future__ import annotations
@@ -71,7 +77,7 @@ class KinematicWeights:
         return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
 
 
-_JUMP = KinematicWeights(acc_base_lin=(0.0, 0.0, 0.01))
+_JUMP = KinematicWeights(acc_base_lin=(0.0, 0.0, 0.01), foot=1e5)
 _GAIT_WEIGHTS = {"jump": _JUMP}
 
 

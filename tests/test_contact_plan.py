@@ -60,7 +60,9 @@ def test_footholds_and_swing():
 
 
 def test_standing_start_then_the_first_full_push_off():
-    g = get_gait("jump")  # public offsets: at t = 0 only 0.05 s of stance were left
+    # public jump timing (stance 0.4; the library's jump uses 0.6, see its notes): at
+    # t = 0 only 0.05 s of stance were left
+    g = get_gait("jump", stance=0.4)
     np.testing.assert_allclose(g.first_liftoff(), 0.55, atol=1e-9)
     plan = _plan(g, 0.0, cmd=(0.3, 0.0, 0.0), v=(0.0, 0.0))
     t, c, feet = np.asarray(plan.t), np.asarray(plan.contact), np.asarray(plan.feet)
