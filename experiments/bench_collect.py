@@ -77,7 +77,8 @@ def main() -> None:
     for gait in args.gaits:
         points = None
         for b in batches:
-            cfg = CollectConfig(gait=gait, batch=b, episode_s=episode)
+            cfg = CollectConfig(gait=gait, batch=b, episode_s=episode, skip_s=0.25,
+                                nominal_s=min(1.0, episode - 0.25))
             if args.scale is not None:
                 cfg = dataclasses.replace(cfg, scale=args.scale)
             n_use = n_dev if b % n_dev == 0 else 1

@@ -3,6 +3,8 @@
 Tiny sizes (0.2 s episodes, batches of 2 over the two CPU test devices): one graph of
 the expert rollout compiles once per module and is shared through the fixture."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -73,17 +75,21 @@ def test_interrupted_run_resumes_to_the_same_dataset(col, full, tmp_path):
 
 
 def test_one_device_gives_the_same_rollouts_as_two(col, env):
-    one = Collector(CFG, env, mesh=parallel.batch_mesh(jax.local_devices()[:1]))
+    """Rollouts 2 and 3 from the two-device batch (one rollout per device) against the
+    same rollouts one at a time on one device: the same per-device program, so the same
+    numbers (a batch of two on one device is a differently vectorised program whose
+    float32 round-off, amplified by contact events, moved a rollout by 0.7 m/s^2 in the
+    IMU after 181 steps: measured)."""
+    one = Collector(dataclasses.replace(CFG, batch=1), env,
+                    mesh=parallel.batch_mesh(jax.local_devices()[:1]))
     one.points = col.points
-    a, da, _ = one.run_batch(1)
     b, db, _ = col.run_batch(1)
-    assert da == db
+    parts = [one.run_batch(i) for i in (2, 3)]
+    assert db == sum(p[1] for p in parts)
+    a = {k: np.concatenate([p[0][k] for p in parts]) for k in b}
     np.testing.assert_array_equal(a["rollout_id"], b["rollout_id"])
-    # the same up to float32 round-off: the two programs sum in different orders, and
-    # contact dynamics amplify the last bits over 200 steps (measured: 1.4e-4 at most)
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-3, atol=1e-4 * max(1.0, np.abs(b[k]).max()),
-                                   err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6, err_msg=k)
 
 
 def test_bad_configurations_raise(env):
