@@ -49,6 +49,8 @@ def run_c(env, expert, vel: float, seconds: float) -> dict:
     import mujoco
     import numpy as np
 
+    from mjx_solo.env import quat_yaw
+
     cmd = jnp.array([vel, 0.0, 0.0], jnp.float32)
     state0 = env.reset(jax.random.PRNGKey(0), q=jnp.asarray(env.q0, jnp.float32))
 
@@ -75,8 +77,7 @@ def run_c(env, expert, vel: float, seconds: float) -> dict:
             if c_failed(env, d):
                 failed_at = float(d.time)
                 break
-        yaw = np.arctan2(2 * (d.qpos[3] * d.qpos[6] + d.qpos[4] * d.qpos[5]),
-                         1 - 2 * (d.qpos[5] ** 2 + d.qpos[6] ** 2))
+        yaw = float(quat_yaw(d.qpos[3:7]))
         log_t.append(d.time)
         log_v.append(np.cos(yaw) * d.qvel[0] + np.sin(yaw) * d.qvel[1])
         log_z.append(d.qpos[2])

@@ -186,7 +186,8 @@ def collect(config: CollectConfig, out, samples: int, overwrite=False, progress=
     if col.config != config.resolved():
         raise ValueError("collector was built for another configuration")
     writer = store.ShardWriter(out, col.config.to_json(), store.versions(), overwrite)
-    per_batch_max = col.config.batch * col.n_replans * 50
+    steps = col.n_replans * col.expert.steps_per_replan  # samples per rollout
+    per_batch_max = col.config.batch * steps
     bar = _progress(progress, samples)
     bar.update(writer.totals()["samples"])
     index, t_start, new = 0, time.perf_counter(), 0
@@ -196,10 +197,11 @@ def collect(config: CollectConfig, out, samples: int, overwrite=False, progress=
         if index not in writer.done:
             arrays, dropped, info = col.run_batch(index)
             writer.write(index, arrays, dropped, dict(invalid_starts=info["invalid_starts"]))
-            new += len(arrays["rollout_id"]) * col.n_replans * 50
+            got = len(arrays["rollout_id"]) * steps
+            new += got
             tot = writer.totals()
             kept = tot["kept_rollouts"] / max(tot["kept_rollouts"] + tot["dropped_rollouts"], 1)
-            bar.update(len(arrays["rollout_id"]) * col.n_replans * 50)
+            bar.update(got)
             bar.set_postfix(rollouts=tot["kept_rollouts"] + tot["dropped_rollouts"],
                             kept=f"{kept:.0%}",
                             samples_s=f"{new / (time.perf_counter() - t_start):.0f}")
