@@ -111,6 +111,15 @@ class Expert:
         return plan, ocp.build_problem(self.gait, self.ccfg, plan, x0, q[3:7], command,
                                        self.inertia)
 
+    def _rest_controls(self, plan, v):
+        """(T, 18) cold-start accelerations: stop every joint within the first interval
+        (the initial rollout then stays at the measured configuration). Zero
+        accelerations instead carry mid-swing joint velocities (up to ~20 rad/s) over the
+        whole 0.25 s horizon; from that linearisation point iLQR converged to another
+        local minimum (joints 2.5-4 rad off the warm-started plan, cost 1.3-2x higher)
+        at every trot start 0.15-0.2 s into a half period, and the robot fell."""
+        return jnp.zeros((self.n_kin, 18), v.dtype).at[0].set(-v / plan.dt[0])
+
     def _kinematic(self, plan, problem, sol, q, v, u_init):
         n = self.n_kin
         z = problem.x_ref[:, 2] - self.inertia.com_offset[2]
@@ -135,7 +144,9 @@ class Expert:
         if previous is not None:
             warm = admm.warm_start(problem, previous)
             start = jax.tree.map(lambda c, w: jnp.where(cold, c, w), start, warm)
-            u_init = jnp.where(cold, 0.0, u_init)
+            u_init = jnp.where(cold, self._rest_controls(plan, v), u_init)
+        elif u_init is None:
+            u_init = self._rest_controls(plan, v)
         sol = admm.solve(problem, self.ccfg, start)
         ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
         return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
@@ -145,7 +156,7 @@ class Expert:
     def init(self, state: EnvState, command) -> MPCState:
         """Cold solve at the state's time and measured (ground-truth) state."""
         command = check_array("command", command, (3,))
-        return self._solve(state, command, None, jnp.zeros((self.n_kin, 18)))
+        return self._solve(state, command, None, None)
 
     def blank(self, state: EnvState, command) -> MPCState:
         """An MPC state whose next replan (the first of a rollout) solves cold. Use it

@@ -61,24 +61,54 @@ def test_batched_equals_looped_cold_start_equals_init_and_no_recompile(trot):
     assert trot["roll"]._cache_size() == 1
 
 
-def test_kinematic_ilqr_cost_never_increases(trot):
-    expert = trot["expert"]
-    one = jax.tree.map(lambda a: a[0], trot["states"])
-    q, v, cmd = one.data.qpos, one.data.qvel, trot["cmd"][0]
+@pytest.fixture(scope="module")
+def kinematic_solve(trot):
+    """Jitted centroidal + kinematic solve at (t, q, v), iLQR from zero accelerations
+    (rest=False) or from Expert's cold start (rest=True); one compile for both."""
+    expert, cmd = trot["expert"], trot["cmd"][0]
 
-    def solve(q, v):
+    @jax.jit
+    def solve(t, q, v, rest):
         from centroidal import admm
 
-        plan, problem = expert._problem(one.t, q, v, cmd)
+        plan, problem = expert._problem(t, q, v, cmd)
         sol = admm.replan(problem, expert.ccfg)
-        ks, _ = expert._kinematic(plan, problem, sol, q, v, jnp.zeros((expert.n_kin, 18)))
+        u0 = jnp.where(rest, expert._rest_controls(plan, v), 0.0)
+        ks, _ = expert._kinematic(plan, problem, sol, q, v, u0)
         return ks
 
-    ks = jax.jit(solve)(q, v)
+    return solve
+
+
+def test_kinematic_ilqr_cost_never_increases(trot, kinematic_solve):
+    one = jax.tree.map(lambda a: a[0], trot["states"])
+    ks = kinematic_solve(one.t, one.data.qpos, one.data.qvel, False)
     costs = np.asarray(ks.costs)[: int(ks.iters) + 1]
     assert np.isfinite(costs).all() and len(costs) >= 2
     assert np.all(np.diff(costs) <= 1e-6 * costs[0])
     assert costs[-1] < 0.5 * costs[0]
+
+
+# The nominal trot (0.5 m/s) at t = 0.65 s, 0.15 s into a half period: FL and HR at
+# mid-swing with joint velocities up to 7.7 rad/s.
+MID_SWING_Q = [0.2379, -0.0016, 0.2074, 0.9907, 0.1335, -0.0174, -0.0213, -0.3155, 0.7826,
+               -1.6407, -0.274, 1.2146, -2.1106, -0.377, -0.7169, 1.7483, -0.242, -1.235, 2.0523]
+MID_SWING_V = [0.3654, 0.0542, 0.0393, -0.5433, -0.1144, 0.1538, 0.0821, 1.7243, -0.1881,
+               -3.0122, -7.7176, -5.6327, 0.0123, -6.6678, 0.9366, 0.3047, 2.2336, 0.1086]
+
+
+def test_cold_start_mid_swing_stays_near_the_measured_configuration(kinematic_solve):
+    """Expert's cold start (every joint stopped in the first interval) converges to a
+    plan near the measured joints. From zero accelerations the linearisation point
+    carried the swing velocities over the horizon and iLQR settled in another local
+    minimum (joints 2.3 rad off, cost 1.6x); every cold start there fell."""
+    q, v = jnp.asarray(MID_SWING_Q), jnp.asarray(MID_SWING_V)
+    q = q.at[3:7].set(q[3:7] / jnp.linalg.norm(q[3:7]))
+    cold = kinematic_solve(jnp.float32(0.65), q, v, True)
+    zero = kinematic_solve(jnp.float32(0.65), q, v, False)
+    assert bool(cold.converged)
+    assert np.abs(np.asarray(cold.x[:, 7:19]) - np.asarray(q[7:])).max() < 1.0
+    assert float(cold.cost) <= float(zero.cost) * (1 + 1e-4)
 
 
 def test_bad_inputs_raise_clear_errors(env):
