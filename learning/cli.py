@@ -122,7 +122,7 @@ def cmd_train(a) -> None:
     except (FileNotFoundError, ValueError) as e:
         _fail(f"--data {a.data}: {e}")
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
-              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0])
+              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0], unroll=a.unroll)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -217,6 +217,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=1e-3)
     t.add_argument("--n-hist", type=int, default=10)
     t.add_argument("--seeds", type=int, nargs="+", default=[0])
+    t.add_argument("--unroll", type=int, default=1,
+                   help="unroll of the epoch's minibatch scan (speed only; 4-8 on a GPU)")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

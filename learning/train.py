@@ -55,10 +55,11 @@ class TrainConfig:
     estimator_hidden: tuple[int, ...] = networks.ESTIMATOR_HIDDEN
     checkpoint_every: int = 10
     eval_chunk: int = 4096
+    unroll: int = 1  # lax.scan unroll of an epoch's minibatch loop: speed only (GPU)
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
-        for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk"):
+        for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk", "unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
@@ -182,7 +183,8 @@ def _compiled(static: TrainConfig):
         key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
         n, b = data.x_train.shape[0], static.batch_size
         batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
-        state, losses = jax.lax.scan(functools.partial(step, data), state, batches)
+        state, losses = jax.lax.scan(functools.partial(step, data), state, batches,
+                                     unroll=static.unroll)
         return state, losses.mean(), test_loss(state, data)
 
     return (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(test_loss, in_axes=(0, None))),
@@ -214,7 +216,7 @@ class TrainResult:
 
 
 # ------------------------------------------------------------------ checkpoints
-_RESUMABLE = ("epochs", "checkpoint_every")  # config fields a resumed run may change
+_RESUMABLE = ("epochs", "checkpoint_every", "unroll")  # config fields a resumed run may change
 
 
 @dataclass

@@ -1,0 +1,174 @@
+"""REPORT.md from a reproduction's results: tables, figures, and the paper's claims
+marked reproduced or not, each with our number.
+
+    python -m experiments.report --results experiments/results --work runs/paper
+
+A controller counts as stable on a gait when at least STABLE (95%) of its episodes
+succeed, as failing below FAILING (50%), and as partial in between; a claim of the
+paper about a cell is reproduced when our class matches it (partial matches neither).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+STABLE, FAILING = 0.95, 0.5
+GAITS = ("trot", "jump", "bound")
+# The paper's outcomes (section 4): True = stable gait, False = the robot falls.
+PAPER = {
+    ("torque", "state"): {"trot": True, "jump": False, "bound": False},
+    ("structured", "state"): {"trot": True, "jump": True, "bound": True},
+    ("pd", "state"): {"trot": True, "jump": True, "bound": True},
+    ("torque", "estimator"): {"trot": False, "jump": False, "bound": False},
+    ("structured", "estimator"): {"trot": True, "jump": True, "bound": False},
+    ("pd", "estimator"): {"trot": True, "jump": True, "bound": True},
+    ("pd", "end_to_end"): {"trot": True, "jump": False, "bound": False},
+}
+PAPER_POLICY_MS, PAPER_NMPC_MS = 0.5, 35.0
+
+
+def _rows(results: Path, name: str) -> list[dict]:
+    p = results / f"{name}.json"
+    if not p.exists():
+        return []
+    d = json.loads(p.read_text())
+    return d.get("rows", [])
+
+
+def _meta(results: Path) -> dict:
+    for name in ("eval_success", "train_time", "pipeline_stages"):
+        p = results / f"{name}.json"
+        if p.exists():
+            return json.loads(p.read_text()).get("meta", {})
+    return {}
+
+
+def classify(rate: float | None) -> str:
+    if rate is None:
+        return "not run"
+    return "stable" if rate >= STABLE else ("fails" if rate < FAILING else "partial")
+
+
+def _fmt(x, nd=2, unit=""):
+    return "-" if x is None else f"{x:.{nd}f}{unit}"
+
+
+def success_table(rows: list[dict], gaits) -> tuple[str, list[dict]]:
+    by = {(r["gait"], r["action_space"], r["input"]): r for r in rows}
+    head = "| action space | input | " + " | ".join(f"{g}: ours (paper)" for g in gaits) + " |"
+    lines = [head, "|" + "---|" * (2 + len(gaits))]
+    claims = []
+    keys = [("nmpc", "expert")] + list(PAPER)
+    for space, inp in keys:
+        cells = []
+        for g in gaits:
+            r = by.get((g, space, inp))
+            rate = None if r is None else r["success_rate"]
+            paper = PAPER.get((space, inp), {}).get(g)
+            ours = "-" if r is None else f"{rate:.0%} of {r['n']}"
+            ptxt = "" if paper is None else (" (stable)" if paper else " (falls)")
+            cells.append(ours + ptxt)
+            if paper is not None and r is not None:
+                c = classify(rate)
+                claims.append(dict(gait=g, action_space=space, input=inp, paper=paper,
+                                   ours=c, rate=rate,
+                                   reproduced=(c == "stable") == paper and c != "partial"))
+        lines.append(f"| {space} | {inp} | " + " | ".join(cells) + " |")
+    return "\n".join(lines), claims
+
+
+def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
+    results, work = Path(results), Path(work)
+    ev = _rows(results, "eval_success")
+    gaits = [g for g in gaits if any(r["gait"] == g for r in ev)] or list(gaits)
+    meta = _meta(results)
+    out = [f"# Reproduction report{' (quick run: tiny sizes, numbers not meaningful)' if quick else ''}",
+           "",
+           f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by "
+           f"`python -m experiments.reproduce{' --quick' if quick else ''}` from the JSON "
+           f"in this folder; commit {meta.get('git_commit', '?')}, device "
+           f"{meta.get('device', '?')}.", ""]
+    table, claims = success_table(ev, gaits)
+    out += ["## Success rates (closed loop, perturbed starts)", "",
+            f"Stable: at least {STABLE:.0%} of the episodes succeed; fails: below "
+            f"{FAILING:.0%}. Episodes of {ev[0]['seconds'] if ev else '?'} s from "
+            "contact-consistent perturbed starts (the collection's scales).", "", table, ""]
+    vel = [r for r in ev if r.get("velocity_error") is not None]
+    if vel:
+        out += ["## Velocity tracking (successful episodes, second half)", "",
+                "| gait | action space | input | forward velocity | error vs command | "
+                "error vs expert |", "|---|---|---|---|---|---|"]
+        for r in vel:
+            out.append(f"| {r['gait']} | {r['action_space']} | {r['input']} | "
+                       f"{_fmt(r.get('v_forward'), 3)} | {_fmt(r.get('velocity_error'), 3)} | "
+                       f"{_fmt(r.get('velocity_error_expert'), 3)} |")
+        out.append("")
+    out += ["## The paper's claims", "", "| claim | gait | paper | ours | reproduced |",
+            "|---|---|---|---|---|"]
+    for c in claims:
+        out.append(f"| {c['action_space']} policy, {c['input']} input | {c['gait']} | "
+                   f"{'stable' if c['paper'] else 'falls'} | {c['ours']} ({c['rate']:.0%}) | "
+                   f"{'yes' if c['reproduced'] else 'NO'} |")
+    tm = _rows(results, "timing")
+    if tm:
+        pol = [r["us_per_call"] for r in tm if r["what"] != "nmpc replan"]
+        nm = [r["us_per_call"] for r in tm if r["what"] == "nmpc replan"]
+        if pol:
+            out.append(f"| policy compute time per action <= {PAPER_POLICY_MS} ms | all | "
+                       f"{PAPER_POLICY_MS} ms | {max(pol) / 1000:.3f} ms (slowest) | "
+                       f"{'yes' if max(pol) / 1000 <= PAPER_POLICY_MS else 'NO'} |")
+        if nm:
+            out.append(f"| NMPC replan about {PAPER_NMPC_MS:.0f} ms | all | {PAPER_NMPC_MS} ms "
+                       f"| {min(nm) / 1000:.1f}-{max(nm) / 1000:.1f} ms | (ours, measured "
+                       "the same way) |")
+    out.append("")
+    if tm:
+        out += ["## Compute time per call (CPU)", "", "| gait | what | device | µs |",
+                "|---|---|---|---|"]
+        out += [f"| {r['gait']} | {r['what']} | {r['device']} | {r['us_per_call']:.1f} |"
+                for r in tm]
+        out.append("")
+    tt = _rows(results, "train_time")
+    st = _rows(results, "pipeline_stages")
+    if tt or st:
+        out += ["## Wall time", "", "| gait | stage / network | device | seconds |",
+                "|---|---|---|---|"]
+        out += [f"| {r['gait']} | {r['stage']} | {r['device']} | {r['seconds']:.0f} |" for r in st]
+        out += [f"| {r['gait']} | train {r['network']} ({r['epochs']} epochs, "
+                f"{r['samples']:,} samples) | {r['device']} | {r['seconds']:.0f} |" for r in tt]
+        out.append("")
+    pu = _rows(results, "push_recovery")
+    if pu:
+        out += ["## Push recovery (largest impulse survived, N s)", "",
+                "| gait | controller | " + " | ".join(
+                    f"{d:g}°" for d in sorted({r['direction_deg'] for r in pu})) + " |",
+                "|---|---|" + "---|" * len({r['direction_deg'] for r in pu})]
+        for key in sorted({(r["gait"], r["action_space"], r["input"]) for r in pu}):
+            rs = sorted((r for r in pu if (r["gait"], r["action_space"], r["input"]) == key),
+                        key=lambda r: r["direction_deg"])
+            out.append(f"| {key[0]} | {key[1]} / {key[2]} | " +
+                       " | ".join(f"{r['max_impulse_ns']:.2f}" for r in rs) + " |")
+        out.append("")
+    figs = [f for f in ("fig2_velocity.png", "fig3_test_loss.png", "fig4_push.png")
+            if (results / f).exists()]
+    if figs:
+        out += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    path = results / "REPORT.md"
+    path.write_text("\n".join(out))
+    return path
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--results", type=Path, default=Path(__file__).parent / "results")
+    p.add_argument("--work", type=Path, default=Path("runs/paper"))
+    p.add_argument("--quick", action="store_true")
+    a = p.parse_args()
+    print("wrote", write(a.results, a.work, quick=a.quick))
+
+
+if __name__ == "__main__":
+    main()

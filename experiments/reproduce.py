@@ -1,0 +1,384 @@
+"""Reproduce the paper end to end: data, networks, closed-loop evaluation, figures, report.
+
+    python -m experiments.reproduce                 # paper scale (a GPU), all gaits
+    python -m experiments.reproduce --quick         # 2-core CPU, trot, small sizes
+    python -m experiments.reproduce --gaits trot --stages collect train
+
+Stages, per gait, in order (each resumable; a finished stage is kept and skipped):
+  collect   expert data from perturbed starts (learning.collect) -> WORK/GAIT/data
+  train     the five networks of the paper (torque, structured and PD policies on the
+            state, the estimator, the end-to-end PD network) -> WORK/GAIT/nets/NAME
+  evaluate  closed-loop success of the expert, of every policy on the ground-truth
+            state and on the estimator's state, and of the end-to-end network, from
+            the same perturbed starts; velocity tracking traces for Fig. 2
+  push      push recovery (Fig. 4) of the PD policy with the estimator and of the expert
+  timing    compute time per action of each controller and per NMPC replan (CPU)
+and then, over all gaits: figures (Fig. 2, 3, 4 as PNG) and the report (REPORT.md).
+A stage's marker WORK/GAIT/STAGE.json holds its rows and wall time; results go to
+RESULTS/{eval_success, push_recovery, timing, train_time, pipeline_stages}.json by the
+project's convention. RESULTS is experiments/results at paper scale and
+experiments/output/quick/results with --quick (the committed paper-scale results are not
+overwritten by a quick run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+ROOT = Path(__file__).resolve().parent
+STAGES = ("collect", "train", "evaluate", "push", "timing")
+# (run name, network, action space): the paper's five networks for one gait
+NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy", "structured"),
+            ("policy_pd", "policy", "pd"), ("estimator", "estimator", "pd"),
+            ("end_to_end", "end_to_end", "pd"))
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Sizes of one reproduction run."""
+
+    samples: dict  # kept samples per gait
+    collect_batch: int  # rollouts per collection batch
+    episode_s: float
+    epochs: int
+    batch_size: int
+    eval_episodes: int
+    eval_seconds: float
+    push_episodes: int
+    push_iters: int
+    push_time: float
+    push_after: float
+    timing_calls: int
+    unroll: int = 1  # training scan unroll (speed only)
+
+
+PAPER = Scale(samples={"trot": 264_450, "jump": 266_350, "bound": 220_500}, collect_batch=256,
+              episode_s=3.0, epochs=500, batch_size=64, eval_episodes=100, eval_seconds=10.0,
+              push_episodes=1, push_iters=6, push_time=2.0, push_after=2.0, timing_calls=1000,
+              unroll=8)
+QUICK = Scale(samples={"trot": 9_000, "jump": 9_000, "bound": 9_000}, collect_batch=4,
+              episode_s=1.5, epochs=4, batch_size=64, eval_episodes=4, eval_seconds=1.5,
+              push_episodes=1, push_iters=3, push_time=0.5, push_after=0.5, timing_calls=200)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="2-core CPU sizes (make demo)")
+    p.add_argument("--gaits", nargs="+", default=None,
+                   help="default: trot jump bound (paper), trot (--quick)")
+    p.add_argument("--stages", nargs="+", default=list(STAGES) + ["figures", "report"],
+                   choices=list(STAGES) + ["figures", "report"])
+    p.add_argument("--work", type=Path, default=None,
+                   help="datasets, checkpoints, stage markers (default runs/paper or "
+                        "runs/quick)")
+    p.add_argument("--results", type=Path, default=None, help="results directory")
+    p.add_argument("--redo", nargs="*", default=[], choices=STAGES,
+                   help="rerun these stages even if their markers exist")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+class Run:
+    """Paths, sizes and stage markers of one reproduction."""
+
+    def __init__(self, args):
+        self.quick = args.quick
+        self.scale = QUICK if args.quick else PAPER
+        self.gaits = args.gaits or (["trot"] if args.quick else ["trot", "jump", "bound"])
+        tag = "quick" if args.quick else "paper"
+        self.work = args.work or Path("runs") / tag
+        self.results = args.results or (ROOT / "output" / "quick" / "results" if args.quick
+                                        else ROOT / "results")
+        self.redo = set(args.redo)
+        self.seed = args.seed
+        for g in self.gaits:
+            from centroidal.gaits import get_gait
+
+            get_gait(g)  # unknown gait: a clear error before any work
+
+    def gait_dir(self, gait: str) -> Path:
+        return self.work / gait
+
+    def marker(self, gait: str, stage: str) -> Path:
+        return self.gait_dir(gait) / f"{stage}.json"
+
+    def done(self, gait: str, stage: str) -> dict | None:
+        m = self.marker(gait, stage)
+        if stage in self.redo or not m.exists():
+            return None
+        try:
+            return json.loads(m.read_text())
+        except json.JSONDecodeError:
+            return None  # a damaged marker: redo the stage
+
+    def finish(self, gait: str, stage: str, info: dict) -> dict:
+        m = self.marker(gait, stage)
+        m.parent.mkdir(parents=True, exist_ok=True)
+        tmp = m.with_name(m.name + ".tmp")
+        tmp.write_text(json.dumps(info, indent=1))
+        os.replace(tmp, m)
+        return info
+
+
+def log(msg: str) -> None:
+    print(time.strftime("[%H:%M:%S] ") + msg, flush=True)
+
+
+# ---------------------------------------------------------------------- stages
+def stage_collect(run: Run, gait: str) -> dict:
+    from learning.collect import CollectConfig, collect
+
+    s = run.scale
+    cfg = CollectConfig(gait=gait, batch=s.collect_batch, episode_s=s.episode_s,
+                        nominal_s=min(CollectConfig.nominal_s, s.episode_s - 0.5),
+                        skip_s=min(CollectConfig.skip_s, s.episode_s / 3), seed=run.seed)
+    t0 = time.perf_counter()
+    man = collect(cfg, run.gait_dir(gait) / "data", s.samples[gait])
+    return dict(seconds=time.perf_counter() - t0, totals=man.get("totals", {}),
+                complete=man.get("complete", False))
+
+
+def stage_train(run: Run, gait: str) -> dict:
+    from learning import store, train
+
+    s = run.scale
+    arrays = store.load(run.gait_dir(gait) / "data")
+    out, total = {}, 0.0
+    for name, network, space in NETWORKS:
+        cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
+                                batch_size=s.batch_size, seed=run.seed, unroll=s.unroll)
+        log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
+        t0 = time.perf_counter()
+        res = train.train_many(cfg, arrays, (run.seed,), run.gait_dir(gait) / "nets" / name,
+                               log_every=max(1, s.epochs // 10))
+        dt = time.perf_counter() - t0
+        total += dt
+        out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
+                         init_test_loss=res.curves["init_test_loss"])
+    n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
+    return dict(seconds=total, networks=out, samples=n)
+
+
+def _controllers(run: Run, env, gait: str) -> dict:
+    """{(action_space, input): Controller} of the trained networks."""
+    from learning import train
+    from learning.controllers import make_controller
+
+    nets = {name: train.load(run.gait_dir(gait) / "nets" / name).predictor(0)
+            for name, _, _ in NETWORKS}
+    out = {}
+    for space in ("torque", "structured", "pd"):
+        pol = nets[f"policy_{space}"]
+        out[(space, "state")] = make_controller(env, gait, "state", space, policy=pol)
+        out[(space, "estimator")] = make_controller(env, gait, "estimator", space, policy=pol,
+                                                    estimator=nets["estimator"])
+    out[("pd", "end_to_end")] = make_controller(env, gait, "end_to_end", "pd",
+                                                end_to_end=nets["end_to_end"])
+    return out
+
+
+def _points(run: Run, env, gait: str) -> dict:
+    import numpy as np
+
+    from learning import evaluate as E
+
+    path = run.gait_dir(gait) / "points.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    pts = E.nominal_points(env, gait)
+    np.savez(path, **pts)
+    return pts
+
+
+def _eval_config(run: Run, gait: str):
+    from learning.evaluate import EvalConfig
+
+    s = run.scale
+    return EvalConfig(gait=gait, episodes=s.eval_episodes, seconds=s.eval_seconds).resolved()
+
+
+def stage_evaluate(run: Run, gait: str) -> dict:
+    import numpy as np
+
+    from experiments.results_io import device_name
+    from learning.evaluate import evaluate
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    ctrls = _controllers(run, env, gait)
+    cfg = _eval_config(run, gait)
+    t0 = time.perf_counter()
+    res = evaluate(env, {f"{a}/{i}": c for (a, i), c in ctrls.items()}, cfg,
+                   points=_points(run, env, gait), progress=log)
+    dev = device_name()
+    rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
+                 seconds=cfg.seconds, **res["expert"])]
+    rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
+                  **res[f"{a}/{i}"]) for (a, i) in ctrls]
+    # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
+    traces = {}
+    for name, lg in res["logs"].items():
+        m = res["metrics"][name]
+        t = np.asarray(lg.t) - np.asarray(res["starts"]["t0"])[:, None]
+        v = _forward_velocity(lg)
+        ok = m["success"] & res["starts"]["valid"]
+        traces[name] = dict(t=t[0].tolist(), n=int(ok.sum()),
+                            mean=(v[ok].mean(0) if ok.any() else np.full(t.shape[1], np.nan)
+                                  ).tolist(),
+                            std=(v[ok].std(0) if ok.any() else np.full(t.shape[1], np.nan)
+                                 ).tolist())
+    (run.gait_dir(gait) / "velocity_traces.json").write_text(json.dumps(
+        dict(command=float(cfg.velocity), traces=traces)))
+    return dict(seconds=time.perf_counter() - t0, rows=rows)
+
+
+def _forward_velocity(lg):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_solo.env import quat_yaw
+
+    q, v = np.asarray(lg.q), np.asarray(lg.v)
+    yaw = np.asarray(jax.vmap(jax.vmap(quat_yaw))(jnp.asarray(q[..., 3:7])))
+    return np.cos(yaw) * v[..., 0] + np.sin(yaw) * v[..., 1]
+
+
+def stage_push(run: Run, gait: str) -> dict:
+    from experiments.results_io import device_name
+    from learning import evaluate as E
+    from learning import push as PU
+    from mjx_solo.env import SoloEnv
+
+    s = run.scale
+    env = SoloEnv()
+    cfg = _eval_config(run, gait)
+    pcfg = PU.PushConfig(episodes=s.push_episodes, iters=s.push_iters, push_time=s.push_time,
+                         after=s.push_after)
+    starts = E.perturbed_starts(env, _points(run, env, gait), replace(
+        cfg, episodes=pcfg.episodes))
+    ctrl = _controllers(run, env, gait)[("pd", "estimator")]
+    runners = {("pd", "estimator"): PU.controller_runner(ctrl, pcfg),
+               ("nmpc", "expert"): PU.expert_runner(E.expert_for(env, gait), cfg.command, pcfg)}
+    t0, rows, dev = time.perf_counter(), [], device_name()
+    for (space, inp), runner in runners.items():
+        log(f"{gait}: push recovery of {space}/{inp} ({pcfg.directions} directions)")
+        r = PU.push_recovery(runner, starts, pcfg, env.dt, progress=log)
+        for i, deg in enumerate(r["direction_deg"]):
+            rows.append(dict(gait=gait, action_space=space, input=inp, device=dev,
+                             direction_deg=float(deg),
+                             max_impulse_ns=float(r["max_impulse_ns"][i]),
+                             verified_fraction=float(r["verified_fraction"][i]),
+                             episodes=pcfg.episodes, iters=pcfg.iters))
+    return dict(seconds=time.perf_counter() - t0, rows=rows)
+
+
+def stage_timing(run: Run, gait: str) -> dict:
+    from learning import evaluate as E
+    from learning import timing
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    cpu = f"cpu ({os.cpu_count()} cores)"
+    ctrls = _controllers(run, env, gait)
+    t0, rows = time.perf_counter(), []
+    for (space, inp), c in ctrls.items():
+        us = timing.controller_us(c, run.scale.timing_calls)
+        rows.append(dict(what=f"{space} policy, {inp} input", gait=gait, device=cpu,
+                         us_per_call=us))
+        log(f"{gait}: {rows[-1]['what']}: {us:.1f} us per action")
+    us = timing.expert_replan_us(E.expert_for(env, gait), _eval_config(run, gait).command)
+    rows.append(dict(what="nmpc replan", gait=gait, device=cpu, us_per_call=us))
+    log(f"{gait}: NMPC replan: {us / 1000:.1f} ms")
+    return dict(seconds=time.perf_counter() - t0, rows=rows)
+
+
+STAGE_FNS = dict(collect=stage_collect, train=stage_train, evaluate=stage_evaluate,
+                 push=stage_push, timing=stage_timing)
+
+
+# ---------------------------------------------------------------------- results
+def write_results(run: Run) -> None:
+    """Rows of every finished stage -> RESULTS/*.json (regenerated from the markers)."""
+    from experiments.results_io import device_name, write_results as write
+
+    run.results.mkdir(parents=True, exist_ok=True)
+    tables = {"eval_success": [], "push_recovery": [], "timing": [], "train_time": [],
+              "pipeline_stages": []}
+    dev = device_name()
+    for g in run.gaits:
+        for stage in STAGES:
+            m = run.marker(g, stage)
+            try:
+                info = json.loads(m.read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                continue
+            tables["pipeline_stages"].append(dict(gait=g, stage=stage,
+                                                  device=info.get("device", dev),
+                                                  seconds=round(info["seconds"], 1)))
+            if stage == "evaluate":
+                tables["eval_success"] += info["rows"]
+            elif stage == "push":
+                tables["push_recovery"] += info["rows"]
+            elif stage == "timing":
+                tables["timing"] += info["rows"]
+            elif stage == "train":
+                for name, n in info["networks"].items():
+                    tables["train_time"].append(dict(gait=g, network=name, device=info["device"],
+                                                     seconds=round(n["seconds"], 1),
+                                                     epochs=n["epochs"], samples=info["samples"],
+                                                     test_loss=n["test_loss"]))
+                tables["train_time"].append(dict(gait=g, network="all five", device=info["device"],
+                                                 seconds=round(info["seconds"], 1),
+                                                 epochs=run.scale.epochs,
+                                                 samples=info["samples"]))
+    for name, rows in tables.items():
+        if rows:
+            write(name, rows, run.results)
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    run = Run(args)
+    from experiments.results_io import device_name
+
+    dev = device_name()
+    log(f"reproduce ({'quick' if run.quick else 'paper scale'}): gaits {run.gaits}, "
+        f"stages {args.stages}, device {dev}, work {run.work}")
+    t_all = time.perf_counter()
+    for g in run.gaits:
+        for stage in STAGES:
+            if stage not in args.stages:
+                continue
+            if run.done(g, stage) is not None:
+                log(f"{g}: {stage} already done ({run.marker(g, stage)})")
+                continue
+            log(f"{g}: {stage} ...")
+            info = STAGE_FNS[stage](run, g)
+            info["device"] = dev
+            run.finish(g, stage, info)
+            log(f"{g}: {stage} done in {info['seconds']:.0f} s")
+            write_results(run)
+    write_results(run)
+    if "figures" in args.stages:
+        from experiments import figures
+
+        figures.make_all(run.work, run.gaits, run.results)
+    if "report" in args.stages:
+        from experiments import report
+
+        path = report.write(run.results, run.work, run.gaits, quick=run.quick)
+        log(f"report: {path}")
+    log(f"all done in {time.perf_counter() - t_all:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
