@@ -82,6 +82,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--redo", nargs="*", default=[], choices=STAGES,
                    help="rerun these stages even if their markers exist")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=None, help="override the training epochs")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="override the evaluation episodes per controller")
     return p.parse_args(argv)
 
 
@@ -91,6 +94,10 @@ class Run:
     def __init__(self, args):
         self.quick = args.quick
         self.scale = QUICK if args.quick else PAPER
+        if args.epochs is not None:
+            self.scale = replace(self.scale, epochs=args.epochs)
+        if args.episodes is not None:
+            self.scale = replace(self.scale, eval_episodes=args.episodes)
         self.gaits = args.gaits or (["trot"] if args.quick else ["trot", "jump", "bound"])
         tag = "quick" if args.quick else "paper"
         self.work = args.work or Path("runs") / tag
@@ -133,14 +140,19 @@ def log(msg: str) -> None:
 
 # ---------------------------------------------------------------------- stages
 def stage_collect(run: Run, gait: str) -> dict:
-    from learning.collect import CollectConfig, collect
+    import numpy as np
+
+    from learning.collect import CollectConfig, Collector, collect
 
     s = run.scale
     cfg = CollectConfig(gait=gait, batch=s.collect_batch, episode_s=s.episode_s,
                         nominal_s=min(CollectConfig.nominal_s, s.episode_s - 0.5),
                         skip_s=min(CollectConfig.skip_s, s.episode_s / 3), seed=run.seed)
     t0 = time.perf_counter()
-    man = collect(cfg, run.gait_dir(gait) / "data", s.samples[gait])
+    col = Collector(cfg)
+    man = collect(cfg, run.gait_dir(gait) / "data", s.samples[gait], collector=col)
+    if col.points is not None:  # the nominal start points, reused by the evaluation
+        np.savez(run.gait_dir(gait) / "points.npz", **col.points)
     return dict(seconds=time.perf_counter() - t0, totals=man.get("totals", {}),
                 complete=man.get("complete", False))
 
