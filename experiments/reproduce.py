@@ -295,7 +295,7 @@ def stage_push(run: Run, gait: str) -> dict:
 
 def stage_timing(run: Run, gait: str) -> dict:
     from learning import evaluate as E
-    from learning import timing
+    from learning import export, timing
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
@@ -307,6 +307,13 @@ def stage_timing(run: Run, gait: str) -> dict:
         rows.append(dict(what=f"{space} policy, {inp} input", gait=gait, device=cpu,
                          us_per_call=us))
         log(f"{gait}: {rows[-1]['what']}: {us:.1f} us per action")
+        if inp != "state":  # the deployable form: folded layers in numpy
+            path = export.save(export.from_controller(c),
+                               run.gait_dir(gait) / "export" / f"{space}_{inp}.npz")
+            us = timing.numpy_controller_us(export.load(path), 10 * run.scale.timing_calls)
+            rows.append(dict(what=f"{space} policy, {inp} input, numpy export", gait=gait,
+                             device="cpu (numpy)", us_per_call=us))
+            log(f"{gait}: {rows[-1]['what']}: {us:.1f} us per action")
     us = timing.expert_replan_us(E.expert_for(env, gait), _eval_config(run, gait).command)
     rows.append(dict(what="nmpc replan", gait=gait, device=cpu, us_per_call=us))
     log(f"{gait}: NMPC replan: {us / 1000:.1f} ms")

@@ -49,6 +49,14 @@ def controller_us(ctrl: Controller, n: int = 1000, device=None) -> float:
         return median_us(fn, args, n)
 
 
+def numpy_controller_us(pol, n: int = 2000) -> float:
+    """Median µs of one NumpyController.step (learning.export: the deployable form,
+    numpy on one thread) on a fixed measurement."""
+    meas = np.linspace(-1.0, 1.0, MEAS_DIM).astype(np.float32)
+    pol.reset()
+    return median_us(lambda: pol.step(meas, 0.3), (), n)
+
+
 def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
     """Median µs of jit(expert.replan) on one robot at q0, warm-started from one replan."""
     device = _cpu() if device is None else device
@@ -60,4 +68,4 @@ def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
         return median_us(fn, (mpc, s, cmd), n)
 
 
-__all__ = ["controller_us", "expert_replan_us", "median_us"]
+__all__ = ["controller_us", "expert_replan_us", "median_us", "numpy_controller_us"]

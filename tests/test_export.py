@@ -1,0 +1,74 @@
+"""Deployment export: folded affine layers in numpy equal the Flax controllers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from learning import controllers as C
+from learning import export, networks
+from learning.normalize import Normalizer
+
+H = 3
+
+
+def predictor(name, space, seed):
+    """A small network with non-trivial BatchNorm statistics and normalizers."""
+    net, d_in, d_out = networks.make_network(name, space, H, policy_hidden=(16, 16),
+                                             estimator_hidden=(16,))
+    v = networks.init_variables(net, d_in, jax.random.PRNGKey(seed))
+    rng = np.random.default_rng(seed)
+
+    def noisy(path, a):
+        key = jax.tree_util.keystr(path)
+        if "var" in key:
+            return jnp.asarray(rng.uniform(0.3, 3.0, a.shape), a.dtype)
+        if "mean" in key or "bias" in key or "scale" in key:
+            return a + jnp.asarray(rng.normal(0, 0.3, a.shape), a.dtype)
+        return a
+
+    v = jax.tree_util.tree_map_with_path(noisy, v)
+    norm = lambda d: Normalizer(jnp.asarray(rng.normal(0, 1, d), jnp.float32),  # noqa: E731
+                                jnp.asarray(rng.uniform(0.5, 2, d), jnp.float32))
+    return networks.Predictor(net, v, norm(d_in), norm(d_out))
+
+
+@pytest.mark.parametrize("kind,space", [("estimator", "pd"), ("estimator", "structured"),
+                                        ("end_to_end", "torque")])
+def test_numpy_export_equals_the_controller(env, kind, space, tmp_path):
+    if kind == "estimator":
+        ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
+                                 estimator=predictor("estimator", space, 1))
+    else:
+        ctrl = C.make_controller(env, "trot", kind, space,
+                                 end_to_end=predictor("end_to_end", space, 2))
+    path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
+    pol = export.load(path)
+    step = jax.jit(lambda c, m, p: ctrl.act_core(c, jnp.zeros(43), m, p, jnp.zeros(12),
+                                                 jnp.zeros(12)))
+    carry = ctrl.init(None, 0.0)
+    rng = np.random.default_rng(3)
+    for i in range(5):  # the first step fills the history, later ones slide it
+        meas = rng.normal(0, 1, 30).astype(np.float32)
+        phase = np.float32(0.1 * i)
+        want, carry = step(carry, jnp.asarray(meas), phase)
+        got = pol.step(meas, phase)
+        np.testing.assert_allclose(got, np.asarray(want), atol=2e-4, rtol=1e-4)
+    assert np.abs(got).max() <= env.torque_limit
+
+
+def test_export_errors(env, tmp_path):
+    state = C.make_controller(env, "trot", "state", "pd", policy=predictor("policy", "pd", 0))
+    with pytest.raises(ValueError, match="proprioceptive"):
+        export.from_controller(state)
+    with pytest.raises(FileNotFoundError, match="no exported controller"):
+        export.load(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable"):
+        export.load(bad)
+    ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy", "pd", 0),
+                             estimator=predictor("estimator", "pd", 1))
+    pol = export.load(export.save(export.from_controller(ctrl), tmp_path / "c.npz"))
+    with pytest.raises(ValueError, match="finite"):
+        pol.step(np.full(30, np.nan), 0.0)
