@@ -85,7 +85,8 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     ev = _rows(results, "eval_success")
     gaits = [g for g in gaits if any(r["gait"] == g for r in ev)] or list(gaits)
     meta = _meta(results)
-    out = [f"# Reproduction report{' (quick run: tiny sizes, numbers not meaningful)' if quick else ''}",
+    title = " (quick run: tiny sizes, numbers not meaningful)" if quick else ""
+    out = [f"# Reproduction report{title}",
            "",
            f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by "
            f"`python -m experiments.reproduce{' --quick' if quick else ''}` from the JSON "

@@ -327,7 +327,8 @@ STAGE_FNS = dict(collect=stage_collect, train=stage_train, evaluate=stage_evalua
 # ---------------------------------------------------------------------- results
 def write_results(run: Run) -> None:
     """Rows of every finished stage -> RESULTS/*.json (regenerated from the markers)."""
-    from experiments.results_io import device_name, write_results as write
+    from experiments.results_io import device_name
+    from experiments.results_io import write_results as write
 
     run.results.mkdir(parents=True, exist_ok=True)
     tables = {"eval_success": [], "push_recovery": [], "timing": [], "train_time": [],
