@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: demo test lint bench clean
+.PHONY: demo push-demo test lint bench clean
 
 $(STAMP): pyproject.toml constraints-cpu.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,6 +15,9 @@ $(STAMP): pyproject.toml constraints-cpu.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(PY) -m experiments.reproduce --quick
+
+push-demo: $(STAMP)
 	$(PY) -m experiments.demo
 
 test: $(STAMP)
@@ -27,4 +30,4 @@ bench: $(STAMP)
 	$(PY) -m experiments.bench_sim
 
 clean:
-	rm -rf build experiments/output
+	rm -rf build experiments/output runs/quick
