@@ -17,13 +17,22 @@ Solved by Gauss-Newton iLQR (ilqr.py) from the current measured state.
 
 Kinematics by TreeFK (kinematics.py): about 19 s to compile cold and 10 ms per solve
 on 2 CPU cores (through mjx.kinematics it was 70 s and 35 ms).
-Deviation from the public weights: joint acceleration 1 -> 1e-3 and joint velocity
-0.5 -> 0.01. With knots 0.05 s apart, lifting a swing foot 2-3 cm within one interval
-takes joint accelerations near 100 rad/s^2; at weight 1 (or 0.01) that costs more than
-the foot tracking, the planned swing feet stayed within 1 cm of the floor and in
-closed loop the hind feet dragged (measured friction force about 1 N through most of
-each swing, and the trot ran at 0.34 m/s instead of 0.5). At 1e-4 the plans become
-jerky and the closed-loop trot fell after 1.6 s.
+Weights: the public trot vectors (state [0, 0, 10, 1000 x3, 1 x12 | 0 x3, 100 x3,
+0.5 x12], control [0, 0, 1000, 500 x3, 1 x12]) times the public regularisation weights
+5e-2 (state) and 1e-5 (control), which scale those vectors as a whole. An earlier
+version used the vectors as absolute weights (20x the posture cost and 1e5x the
+acceleration cost against foot tracking 1e4 and momentum 500). Then the plan could
+not decelerate the base: base angular accelerations cost 500 per (rad/s^2)^2, so every
+plan coasted at the measured roll rate over its 0.25 s horizon (e.g. +34 deg of roll
+planned in 0.25 s from 2.8 deg) and the joint PD followed it; the closed-loop trot at
+0.5 m/s rolled +-15-18 deg every half period (30 deg is a fall), ran at 0.434 m/s, and
+survived 56% of 10 s episodes from perturbed starts (NVIDIA H200, 87 starts). With the
+public scaling (CPU, 10 s from q0): roll +-5.9 deg, pitch -4.3 to -6.0 deg, 0.467 m/s,
+base height 0.214-0.225 m, a steady limit cycle (acc_base_ang 500 -> 5 alone: +-10 deg).
+Jump keeps the weights it was tuned with under the old reading (not re-measured with
+the public scaling yet): the absolute vectors with joint acceleration 1e-3 and joint
+velocity 0.01 (at 1 the swing feet stayed within 1 cm of the floor and the hind feet
+dragged; at 1e-4 plans became jerky), and the two jump changes below.
 Jump: base vertical acceleration weight 1000 -> 0.01 (default_weights). At 1000 the
 push-off's vertical acceleration (about 20 m/s^2) costs 4e5 per knot against 500 for
 missing the planned CoM velocity by 1 m/s: from standing at t = 0.5 s the centroidal
@@ -55,15 +64,17 @@ Vec3 = tuple[float, float, float]
 
 @dataclass(frozen=True)
 class KinematicWeights:
-    base_pos: Vec3 = (0.0, 0.0, 10.0)
-    base_ori: Vec3 = (1000.0, 1000.0, 1000.0)
-    joints: float = 1.0
+    """Defaults: the public trot vectors x 5e-2 (state) and x 1e-5 (control)."""
+
+    base_pos: Vec3 = (0.0, 0.0, 0.5)
+    base_ori: Vec3 = (50.0, 50.0, 50.0)
+    joints: float = 0.05
     base_lin_vel: Vec3 = (0.0, 0.0, 0.0)
-    base_ang_vel: Vec3 = (100.0, 100.0, 100.0)
-    joint_vel: float = 0.01
-    acc_base_lin: Vec3 = (0.0, 0.0, 1000.0)
-    acc_base_ang: Vec3 = (500.0, 500.0, 500.0)
-    acc_joints: float = 1e-3
+    base_ang_vel: Vec3 = (5.0, 5.0, 5.0)
+    joint_vel: float = 0.025
+    acc_base_lin: Vec3 = (0.0, 0.0, 0.01)
+    acc_base_ang: Vec3 = (0.005, 0.005, 0.005)
+    acc_joints: float = 1e-5
     foot: float = 1e4
     com: float = 0.0
     momentum: float = 500.0
@@ -77,12 +88,16 @@ class KinematicWeights:
         return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
 
 
-_JUMP = KinematicWeights(acc_base_lin=(0.0, 0.0, 0.01), foot=1e5)
+# jump: the weights it was tuned with (the public vectors as absolute weights, see above)
+_JUMP = KinematicWeights(base_pos=(0.0, 0.0, 10.0), base_ori=(1000.0,) * 3, joints=1.0,
+                         base_ang_vel=(100.0,) * 3, joint_vel=0.01,
+                         acc_base_lin=(0.0, 0.0, 0.01), acc_base_ang=(500.0,) * 3,
+                         acc_joints=1e-3, foot=1e5)
 _GAIT_WEIGHTS = {"jump": _JUMP}
 
 
 def default_weights(gait: str) -> KinematicWeights:
-    """The gait's kinematic weights (public trot values unless noted above)."""
+    """The gait's kinematic weights (the scaled public trot values; jump: see above)."""
     return _GAIT_WEIGHTS.get(gait, KinematicWeights())
 
 
