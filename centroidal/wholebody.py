@@ -29,10 +29,11 @@ planned in 0.25 s from 2.8 deg) and the joint PD followed it; the closed-loop tr
 survived 56% of 10 s episodes from perturbed starts (NVIDIA H200, 87 starts). With the
 public scaling (CPU, 10 s from q0): roll +-5.9 deg, pitch -4.3 to -6.0 deg, 0.467 m/s,
 base height 0.214-0.225 m, a steady limit cycle (acc_base_ang 500 -> 5 alone: +-10 deg).
-Jump keeps the weights it was tuned with under the old reading (not re-measured with
-the public scaling yet): the absolute vectors with joint acceleration 1e-3 and joint
-velocity 0.01 (at 1 the swing feet stayed within 1 cm of the floor and the hind feet
-dragged; at 1e-4 plans became jerky), and the two jump changes below.
+Jump: the same scaled weights with foot weight 1e5. In place it jumps periodically for
+10 s (base 0.20-0.29 m) and at 0.3 m/s runs at 0.288 m/s (CPU, 10 s from q0); on the
+unscaled weights with the two changes below it fell at 9.86 s and 1.82 s. Its vertical
+acceleration weight is the scaled public 0.01, the value the change below had reached.
+History, measured on the unscaled weights:
 Jump: base vertical acceleration weight 1000 -> 0.01 (default_weights). At 1000 the
 push-off's vertical acceleration (about 20 m/s^2) costs 4e5 per knot against 500 for
 missing the planned CoM velocity by 1 m/s: from standing at t = 0.5 s the centroidal
@@ -88,16 +89,12 @@ class KinematicWeights:
         return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
 
 
-# jump: the weights it was tuned with (the public vectors as absolute weights, see above)
-_JUMP = KinematicWeights(base_pos=(0.0, 0.0, 10.0), base_ori=(1000.0,) * 3, joints=1.0,
-                         base_ang_vel=(100.0,) * 3, joint_vel=0.01,
-                         acc_base_lin=(0.0, 0.0, 0.01), acc_base_ang=(500.0,) * 3,
-                         acc_joints=1e-3, foot=1e5)
+_JUMP = KinematicWeights(foot=1e5)
 _GAIT_WEIGHTS = {"jump": _JUMP}
 
 
 def default_weights(gait: str) -> KinematicWeights:
-    """The gait's kinematic weights (the scaled public trot values; jump: see above)."""
+    """The gait's kinematic weights (the scaled public trot values; jump: foot 1e5)."""
     return _GAIT_WEIGHTS.get(gait, KinematicWeights())
 
 
