@@ -7,8 +7,9 @@ For each gait, the start points are the replanning times of the nominal trajecto
 (learning.collect); rollout r starts from point r // 2 with a contact-consistent
 perturbation (eq. 6-7) at the data-collection scales times each factor, and the expert
 runs --seconds from there (cold start). Survival = no SoloEnv.failure over the whole
-rollout (a start with a foot over 2 mm in the floor counts as a failure). Rows
-{gait, factor, scale, n, success_rate, invalid_starts, ...} go to
+rollout (a start with a foot over 2 mm in the floor counts as a failure;
+success_rate_valid leaves those starts out). Rows
+{gait, factor, scale, n, success_rate, invalid_starts, success_rate_valid, ...} go to
 experiments/results/mpc_robustness.json, with survival against factor and against time
 in mpc_robustness.png. A gait whose own nominal trajectory falls gets a row saying so.
 """
@@ -32,6 +33,8 @@ def parse() -> argparse.Namespace:
                    help="data-collection scale (multiple of the public sigmas); "
                         "default: CollectConfig's")
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--drop-other-devices", action="store_true",
+                   help="do not keep other devices' rows (they predate a change of the expert)")
     return p.parse_args()
 
 
@@ -67,10 +70,14 @@ def main() -> None:
             wall = time.perf_counter() - t0
             failed = info["failed"]  # (n, R) failed by the end of each period
             ok = 1.0 - failed[:, -1].mean()
+            n_valid = args.n - info["invalid_starts"]  # an invalid start counts as failed
+            ok_valid = (args.n - failed[:, -1].sum()) / n_valid if n_valid else None
             t_fail = (np.argmax(failed, 1) + 1) * 0.05
             rows.append(dict(device=dev, gait=gait, factor=f, scale=round(cfg.scale * f, 4),
                              n=args.n, seconds=args.seconds, success_rate=round(float(ok), 4),
                              invalid_starts=info["invalid_starts"],
+                             success_rate_valid=(None if ok_valid is None
+                                                 else round(float(ok_valid), 4)),
                              median_failure_s=(float(np.median(t_fail[failed[:, -1]]))
                                                if failed[:, -1].any() else None),
                              velocity=cfg.resolved().velocity, wall_s=round(wall, 2)))
@@ -79,7 +86,8 @@ def main() -> None:
                   f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
     if args.no_write:
         return
-    print("wrote", write_results("mpc_robustness", rows))
+    print("wrote", write_results("mpc_robustness", rows,
+                                    merge_other_devices=not args.drop_other_devices))
     plot(rows, curves, RESULTS / "mpc_robustness.png")
 
 
@@ -91,12 +99,19 @@ def plot(rows, curves, path) -> None:
     import numpy as np
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    for gait in sorted({r["gait"] for r in rows if "factor" in r}):
+    styles = ("-", "--", "-.", ":", (0, (1, 3)), (0, (5, 5)))
+    for j, gait in enumerate(sorted({r["gait"] for r in rows if "factor" in r})):
         rs = [r for r in rows if r["gait"] == gait and "factor" in r]
-        a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o-", label=gait)
-        for (g, f), c in curves.items():
-            if g == gait:
-                b.plot(0.05 * np.arange(1, len(c) + 1), c, label=f"{gait} x{f:g}")
+        a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o-",
+               color=f"C{j}", label=gait)
+        fs = sorted(f for g, f in curves if g == gait)
+        for i, f in enumerate(fs):
+            c = curves[(gait, f)]
+            b.plot(0.05 * np.arange(1, len(c) + 1), c, color=f"C{j}",
+                   ls=styles[i % len(styles)], label=f"{gait} x{f:g}")
+    factors = sorted({r["factor"] for r in rows if "factor" in r})
+    a.set_xticks(factors, [f"{f:g}" for f in factors])
+    a.minorticks_off()
     a.axhline(0.95, color="k", ls=":", lw=1)
     a.set(xscale="log", xlabel="perturbation factor (x data-collection scale)",
           ylabel="survival rate", ylim=(0, 1.02), title="survival vs perturbation scale")
