@@ -28,6 +28,8 @@ def parse() -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=None)
     p.add_argument("--samples", type=int, default=None, help="default: the paper's size")
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--drop-other-devices", action="store_true",
+                   help="do not keep other devices' rows (they predate a change of the expert)")
     return p.parse_args()
 
 
@@ -66,7 +68,8 @@ def main() -> None:
               f"{tot['dropped_rollouts']} dropped ({kept:.0%} kept), "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     if not args.no_write:
-        print("wrote", write_results("collect_counts", rows))
+        print("wrote", write_results("collect_counts", rows,
+                                    merge_other_devices=not args.drop_other_devices))
 
 
 if __name__ == "__main__":

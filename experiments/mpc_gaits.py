@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
@@ -32,6 +33,9 @@ def parse() -> argparse.Namespace:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--n", type=int, default=1)
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--videos", type=Path, default=None,
+                   help="write an MP4 of the first robot of each run into this folder "
+                        "(e.g. experiments/output/videos; needs MUJOCO_GL=egl or osmesa)")
     return p.parse_args()
 
 
@@ -88,6 +92,8 @@ def main() -> None:
                "ilqr_iters_mean": float(np.asarray(traj.ilqr_iters).mean())}
         rows.append(row)
         curves[run] = (t, q[0], np.asarray(traj.v[0]), np.asarray(traj.plan_f[0]), first_fail)
+        if args.videos is not None:
+            video(env, q[0], args.videos / f"expert_{name}_{vel:g}.mp4")
         fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         print(f"{name:>9} {vel:>5.2f} {args.n:>4} {ok.mean():>7.2f} {fmt(row['velocity_error']):>6}"
               f" {fmt(row['height_error']):>6} {fmt(row['first_failure_s']):>12} {wall:>7.1f}",
@@ -96,6 +102,17 @@ def main() -> None:
         path = write_results("mpc_gaits", rows, merge_other_devices=False)
         print("wrote", path)
         plot(curves, path.with_suffix(".png"))
+
+
+def video(env, q, path) -> None:
+    """Render one robot's qpos (logged every 10 ms) at 50 fps, if this machine can."""
+    from mjx_solo import render
+
+    if not render.can_render():
+        print("no OpenGL backend (MUJOCO_GL=egl or osmesa): no video")
+        return
+    print("wrote", render.write_video(path, render.render_frames(env.mj_model, q, every=2),
+                                      fps=50))
 
 
 def plot(curves, path) -> None:

@@ -157,6 +157,21 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             if (results / f).exists()]
     if figs:
         out += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    vids = []
+    for g in gaits:
+        try:
+            ev_info = json.loads((work / g / "evaluate.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            continue
+        vids += [(g, label, v) for label, v in ev_info.get("videos", {}).items()]
+    if vids:
+        out += ["## Videos", "", "One episode each, rendered with MuJoCo (not in git: "
+                "`experiments.reproduce` writes them into its work folder).", "",
+                "| gait | controller | episode | outcome | file |", "|---|---|---|---|---|"]
+        out += [f"| {g} | {label} | {v['episode']} | "
+                f"{'succeeds' if v['success'] else 'falls'} | `{v['path']}` |"
+                for g, label, v in vids]
+        out.append("")
     path = results / "REPORT.md"
     path.write_text("\n".join(out))
     return path

@@ -249,7 +249,51 @@ def stage_evaluate(run: Run, gait: str) -> dict:
                                  ).tolist())
     (run.gait_dir(gait) / "velocity_traces.json").write_text(json.dumps(
         dict(command=float(cfg.velocity), traces=traces)))
-    return dict(seconds=time.perf_counter() - t0, rows=rows)
+    videos = _videos(run, gait, res)
+    return dict(seconds=time.perf_counter() - t0, rows=rows, videos=videos)
+
+
+# a failing policy to show, first of these with a failed episode
+FAILING_CANDIDATES = ("torque/estimator", "torque/state", "pd/end_to_end", "structured/estimator",
+                      "structured/state", "pd/state", "pd/estimator")
+
+
+def _videos(run: Run, gait: str, res: dict) -> dict:
+    """MP4s (GIF without ffmpeg) of one episode each of the expert, the PD policy with the
+    estimator and one failing policy -> WORK/GAIT/videos/ (not in git). {} when this
+    machine cannot render (no OpenGL backend)."""
+    import numpy as np
+
+    from mjx_solo import render
+    from mjx_solo.env import SoloEnv
+
+    if not render.can_render():
+        log(f"{gait}: no OpenGL backend here (MUJOCO_GL=egl or osmesa): no videos")
+        return {}
+    valid = np.asarray(res["starts"]["valid"])
+    picks = {}
+    for name in ("expert", "pd/estimator"):
+        if name in res["logs"]:
+            ok = res["metrics"][name]["success"] & valid
+            picks[name] = int(np.argmax(ok)) if ok.any() else int(np.argmax(valid))
+    for name in FAILING_CANDIDATES:
+        fail = ~res["metrics"][name]["success"] & valid if name in res["metrics"] else None
+        if fail is not None and fail.any():
+            picks[f"failing {name}"] = int(np.argmax(fail))
+            break
+    model, every = SoloEnv().mj_model, max(1, 20 // _eval_config(run, gait).log_every)
+    out = {}
+    for label, i in picks.items():
+        name = label.removeprefix("failing ")
+        q = np.asarray(res["logs"][name].q[i])
+        frames = render.render_frames(model, q, every=every)
+        path = render.write_video(run.gait_dir(gait) / "videos" /
+                                  f"{label.replace('/', '_').replace(' ', '_')}.mp4",
+                                  frames, fps=50)
+        out[label] = dict(path=str(path), episode=i,
+                          success=bool(res["metrics"][name]["success"][i]))
+        log(f"{gait}: video of {label} (episode {i}): {path}")
+    return out
 
 
 def _forward_velocity(lg):

@@ -295,10 +295,10 @@ def _save(mngr, out_dir, epoch: int, state: TrainState, curves: dict) -> None:
 
 
 # ------------------------------------------------------------------ training
-def _shard(state, seeds_arr, data):
-    """Spread the seed axis over the devices when it divides evenly (data replicated);
-    on one device, or otherwise, leave everything where it is."""
-    devs = jax.devices()
+def _shard(state, seeds_arr, data, devices=None):
+    """Spread the seed axis over the devices (default: all) when it divides evenly (data
+    replicated); on one device, or otherwise, leave everything where it is."""
+    devs = list(jax.devices() if devices is None else devices)
     if len(devs) == 1 or seeds_arr.shape[0] % len(devs):
         return state, seeds_arr, data
     mesh = jax.sharding.Mesh(np.array(devs), ("seed",))
@@ -309,13 +309,14 @@ def _shard(state, seeds_arr, data):
 
 
 def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
-               stop_after: int | None = None, log_every: int = 10, verbose: bool = True
-               ) -> TrainResult:
+               stop_after: int | None = None, log_every: int = 10, verbose: bool = True,
+               devices=None) -> TrainResult:
     """Train one network per seed (default (config.seed,)) on the same split, vmapped.
 
     arrays: schema dataset dict. out_dir: checkpoints; an existing one with the same
     config and seeds is resumed. stop_after: run at most this many epochs in this call
-    (to fit a time limit; run again to continue)."""
+    (to fit a time limit; run again to continue). devices: those the seed axis is
+    sharded over (default all; used when the seed count is a multiple of theirs)."""
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (config.seed,)))
     if not seeds or min(seeds) < 0:
         raise ValueError(f"train_many needs one or more seeds >= 0, got {seeds}")
@@ -335,7 +336,7 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
         _write_json(Path(out_dir) / "normalizers.json", {"in": in_n.to_json(),
                                                          "out": out_n.to_json()})
         mngr = _manager(out_dir)
-    state, seeds_arr, data = _shard(state, seeds_arr, data)
+    state, seeds_arr, data = _shard(state, seeds_arr, data, devices)
     if "init_test_loss" not in curves:
         curves["init_test_loss"] = np.asarray(test_loss(state, data)).tolist()
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
