@@ -20,8 +20,11 @@ demo: $(STAMP)
 push-demo: $(STAMP)
 	$(PY) -m experiments.demo
 
+# Two workers, whole files each (module fixtures share their compiled functions): XLA
+# compiles on one thread, so on 2 cores two files compiling at once nearly halve the time.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

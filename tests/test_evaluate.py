@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from centroidal.gaits import get_gait
-from learning import actions, cli, networks, timing
+from learning import actions, cli, collect, networks, timing
 from learning import controllers as C
 from learning import evaluate as E
+from learning import perturb as P
 from learning import push as PU
 from learning.normalize import Normalizer
 from mjx_solo import parallel
@@ -55,7 +56,7 @@ def shared(env, points):
     same controller with zero PD gains (zero torque: the same compiled rollout) and the
     expert. The estimator graph is then reused by the history, batched-vs-looped,
     recompile and push tests."""
-    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=0.2)
+    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=2.0)
     ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy"),
                              estimator=predictor("estimator", seed=1))
     zero = C.with_gains(ctrl, pd=actions.PDGains(0.0, 0.0))
@@ -100,7 +101,7 @@ def test_batched_equals_looped(shared):
 
 
 def test_evaluate_again_with_other_values_does_not_recompile(shared, env, points):
-    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=0.3, seed=5)
+    cfg = E.EvalConfig(episodes=8, seconds=0.3, scale=3.0, seed=5)
     fn_e = E.expert_rollout(E.expert_for(env, "trot"), 6, 10, parallel.batch_mesh())
     sizes = (fn_e._cache_size(), shared["fn"]._cache_size())
     other = shared["ctrl"].replace(estimator=predictor("estimator", seed=9))
@@ -108,6 +109,22 @@ def test_evaluate_again_with_other_values_does_not_recompile(shared, env, points
                      record=record)
     assert (fn_e._cache_size(), shared["fn"]._cache_size()) == sizes == (1, 1)
     assert np.abs(res["starts"]["q"] - shared["starts"]["q"]).max() > 1e-3
+
+
+def test_evaluation_perturbs_at_the_collection_scale(env, points):
+    """scale 1 is the data collection's perturbation (CollectConfig.scale x the public
+    sigmas), not the public sigmas themselves (10x larger: a third of the starts then
+    pushed a foot into the floor)."""
+    cfg = E.EvalConfig(episodes=2, seconds=0.05, scale=1.0, seed=3)
+    starts = E.perturbed_starts(env, points, cfg)
+    col = collect.CollectConfig(gait="trot").resolved()
+    k_p, _ = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(3), 0))
+    q1, v1, _ = P.perturbed_start(E.kinematics(env), k_p, jnp.asarray(points["q"][0]),
+                                  jnp.asarray(points["v"][0]), jnp.asarray(points["contact"][0]),
+                                  col.scales.scaled(col.scale), 1.0)
+    np.testing.assert_allclose(starts["q"][0], q1, atol=1e-5)
+    np.testing.assert_allclose(starts["v"][0], v1, atol=1e-5)
+    assert np.abs(starts["v"][0]).max() > 1e-4  # it did perturb
 
 
 def test_no_recompile_with_other_weights_and_starts(shared, env):
