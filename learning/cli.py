@@ -47,6 +47,13 @@ def load_network(path, role: str):
     return res.predictor(0), res.config
 
 
+def train_epochs(path) -> int:
+    """Epochs trained in the run directory `path` (recorded beside evaluation rows)."""
+    from learning import train
+
+    return int(train.load(path).epoch)
+
+
 def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:
     """{input name: Controller} from run directories (None: not evaluated)."""
     from learning.controllers import make_controller
@@ -162,8 +169,10 @@ def cmd_evaluate(a) -> None:
                command_v=cfg.velocity)
     rows = [] if res["expert"] is None else [
         dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
-    rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name])
-             for name, c in ctrls.items()]
+    trained = {role: train_epochs(p) for role, p in (("policy", a.policy),
+               ("estimator", a.estimator), ("end_to_end", a.end_to_end)) if p}
+    rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name],
+                  train_epochs=trained) for name, c in ctrls.items()]
     push_rows, time_rows = [], []
     if a.push:
         pcfg = PU.PushConfig(episodes=a.push_episodes, iters=a.push_iters)
