@@ -59,7 +59,10 @@ class Scale:
     unroll: int = 1  # training scan unroll (speed only)
 
 
-PAPER = Scale(samples={"trot": 264_450, "jump": 266_350, "bound": 220_500}, collect_batch=256,
+# collect_batch 104 (divisible by 1, 2, 4, 8 devices): one batch of 3 s rollouts is
+# 312,000 samples, enough at the kept fractions measured (trot 98%, jump 91%, bound 100%);
+# 256 overshot the trot's 264,450 to 768,000.
+PAPER = Scale(samples={"trot": 264_450, "jump": 266_350, "bound": 220_500}, collect_batch=104,
               episode_s=3.0, epochs=500, batch_size=64, eval_episodes=100, eval_seconds=10.0,
               push_episodes=1, push_iters=6, push_time=2.0, push_after=2.0, timing_calls=1000,
               unroll=8)
