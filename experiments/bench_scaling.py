@@ -165,6 +165,8 @@ def plot(rows, path) -> None:
                                  (axes[1], "train", "steps_per_s", "training steps/s")):
         rs = [r for r in rows if r["kind"] == kind]
         if not rs:
+            ax.text(0.5, 0.5, f"{kind}: not measured", ha="center", transform=ax.transAxes)
+            ax.set_axis_off()
             continue
         n = [r["n_devices"] for r in rs]
         ax.plot(n, [r[key] for r in rs], "o-", label="measured")
@@ -173,6 +175,7 @@ def plot(rows, path) -> None:
             ax.annotate(f"{r['efficiency']:.0%}", (r["n_devices"], r[key]), fontsize=8,
                         textcoords="offset points", xytext=(4, -10))
         ax.set(xlabel="devices", ylabel=label, title=f"{kind} ({rs[0]['device']})")
+        ax.set_xticks(n)
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
