@@ -124,10 +124,14 @@ def plot(curves, path) -> None:
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for run, (t, q, v, f, fails) in curves.items():
-        (line,) = axes[0].plot(t, v[:, 0], lw=0.8, label=run)
-        axes[1].plot(t, q[:, 2], lw=0.8, color=line.get_color())
+        end = min(fails[:1] or [np.inf])  # a fallen robot is drawn only to its failure
+        k = t <= end
+        (line,) = axes[0].plot(t[k], v[k, 0], lw=0.8, label=run)
+        axes[1].plot(t[k], q[k, 2], lw=0.8, color=line.get_color())
         tr = 0.05 * np.arange(f.shape[0])
-        axes[2].step(tr, f[:, :, 2].sum(-1), where="post", lw=0.8, color=line.get_color())
+        kr = tr <= end
+        axes[2].step(tr[kr], f[kr, :, 2].sum(-1), where="post", lw=0.8,
+                     color=line.get_color())
         for x in fails[:1]:
             for ax in axes:
                 ax.axvline(x, color=line.get_color(), ls=":", lw=0.8)
