@@ -53,6 +53,18 @@ def sim_only_seconds(env, states, n_steps: int, mesh) -> float:
     return time.perf_counter() - t0
 
 
+def time_batches(col, first: int, second: int):
+    """Run batch `first` (compiles) then `second`, timed: (compile_s, wall_s, the second's
+    run_batch output)."""
+    t0 = time.perf_counter()
+    col.run_batch(first)
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = col.run_batch(second)
+    wall = time.perf_counter() - t0
+    return t_first - wall, wall, out
+
+
 def main() -> None:
     args = parse()
     import jax
@@ -87,12 +99,7 @@ def main() -> None:
             t0 = time.perf_counter()
             col.points = points = points or col.nominal()
             nominal_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            col.run_batch(0)
-            first = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            arrays, dropped, _ = col.run_batch(1)
-            wall = time.perf_counter() - t0
+            compile_s, wall, (arrays, _, _) = time_batches(col, 0, 1)
             n_steps = col.n_replans * col.expert.steps_per_replan
             states = parallel.shard_batch(jax.vmap(env.reset)(jax.random.split(
                 jax.random.PRNGKey(0), b)), mesh)
@@ -103,12 +110,12 @@ def main() -> None:
                        kept_samples_per_s=round(kept * n_steps / wall, 1),
                        kept_fraction=round(kept / b, 4), sim_share=round(sim / wall, 4),
                        planning_share=round(1 - sim / wall, 4),
-                       compile_s=round(first - wall, 2), nominal_s=round(nominal_s, 2),
+                       compile_s=round(compile_s, 2), nominal_s=round(nominal_s, 2),
                        scale=cfg.scale, n_devices=n_use)
             rows.append(row)
             print(f"{gait:>6} {b:>6} {row['samples_per_s']:>10,.0f} "
                   f"{row['kept_samples_per_s']:>10,.0f} {kept / b:>5.0%} {sim / wall:>9.1%} "
-                  f"{first - wall:>9.1f} {nominal_s:>9.1f}", flush=True)
+                  f"{compile_s:>9.1f} {nominal_s:>9.1f}", flush=True)
             del arrays
     if not args.no_write:
         print("wrote", write_results("bench_collect", rows))

@@ -84,6 +84,7 @@ def bench_collect(gait, counts, per_dev, episode, dev) -> list[dict]:
     import jax
     import numpy as np
 
+    from experiments.bench_collect import time_batches
     from learning.collect import CollectConfig, Collector
     from mjx_solo import parallel
     from mjx_solo.env import SoloEnv
@@ -94,12 +95,7 @@ def bench_collect(gait, counts, per_dev, episode, dev) -> list[dict]:
                             skip_s=min(0.25, episode / 3), nominal_s=episode / 2)
         col = Collector(cfg, env, parallel.batch_mesh(jax.local_devices()[:n]))
         col.points = points = points or col.nominal()
-        t0 = time.perf_counter()
-        col.run_batch(0)
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        arrays, dropped, info = col.run_batch(0)
-        wall = time.perf_counter() - t0
+        compile_s, wall, (arrays, _, info) = time_batches(col, 0, 0)
         steps = col.n_replans * col.expert.steps_per_replan
         # rollouts 0 .. per_dev - 1 are made by every n: compare their recorded states
         failed = np.asarray(info["failed"])[:, -1]
@@ -112,7 +108,7 @@ def bench_collect(gait, counts, per_dev, episode, dev) -> list[dict]:
         rate = n * per_dev * steps / wall
         rows.append(dict(kind="collect", device=dev, gait=gait, n_devices=n,
                          batch=n * per_dev, episode_s=episode, samples_per_s=round(rate, 1),
-                         compile_s=round(first - wall, 2), kept_fraction=round(
+                         compile_s=round(compile_s, 2), kept_fraction=round(
                              float(1 - failed.mean()), 4),
                          max_diff_vs_1=diff, compared_rollouts=len(common)))
     return _efficiency(rows, "samples_per_s")

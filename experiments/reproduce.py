@@ -252,7 +252,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
                                  ).tolist())
     (run.gait_dir(gait) / "velocity_traces.json").write_text(json.dumps(
         dict(command=float(cfg.velocity), traces=traces)))
-    videos = _videos(run, gait, res)
+    videos = _videos(run, env, gait, res)
     return dict(seconds=time.perf_counter() - t0, rows=rows, videos=videos)
 
 
@@ -261,14 +261,13 @@ FAILING_CANDIDATES = ("torque/estimator", "torque/state", "pd/end_to_end", "stru
                       "structured/state", "pd/state", "pd/estimator")
 
 
-def _videos(run: Run, gait: str, res: dict) -> dict:
+def _videos(run: Run, env, gait: str, res: dict) -> dict:
     """MP4s (GIF without ffmpeg) of one episode each of the expert, the PD policy with the
     estimator and one failing policy -> WORK/GAIT/videos/ (not in git). {} when this
     machine cannot render (no OpenGL backend)."""
     import numpy as np
 
     from mjx_solo import render
-    from mjx_solo.env import SoloEnv
 
     if not render.can_render():
         log(f"{gait}: no OpenGL backend here (MUJOCO_GL=egl or osmesa): no videos")
@@ -284,7 +283,7 @@ def _videos(run: Run, gait: str, res: dict) -> dict:
         if fail is not None and fail.any():
             picks[f"failing {name}"] = int(np.argmax(fail))
             break
-    model, every = SoloEnv().mj_model, max(1, 20 // _eval_config(run, gait).log_every)
+    model, every = env.mj_model, max(1, 20 // _eval_config(run, gait).log_every)
     out = {}
     for label, i in picks.items():
         name = label.removeprefix("failing ")

@@ -48,10 +48,11 @@ def load_network(path, role: str):
 
 
 def train_epochs(path) -> int:
-    """Epochs trained in the run directory `path` (recorded beside evaluation rows)."""
+    """Epochs trained in the run directory `path` (its latest checkpoint: one is written at
+    the last epoch), recorded beside evaluation rows."""
     from learning import train
 
-    return int(train.load(path).epoch)
+    return int(train.read_run(path).step or 0)
 
 
 def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:

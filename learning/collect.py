@@ -73,6 +73,11 @@ class CollectConfig:
         c.scales.scaled(c.scale).validate()
         return c
 
+    def perturb_scales(self) -> P.PerturbScales:
+        """The sigmas a start is perturbed with: the gait's scales x scale."""
+        c = self.resolved()
+        return c.scales.scaled(c.scale)
+
     def to_json(self) -> dict:
         return json_ready(dataclasses.asdict(self.resolved()))
 
@@ -94,7 +99,7 @@ class Collector:
         self.expert = MPC.Expert(self.env, c.expert)
         self.kin = self.expert.kin
         self.command = jnp.array([c.velocity, 0.0, 0.0], jnp.float32)
-        self.scales = c.scales.scaled(c.scale)
+        self.scales = c.perturb_scales()
         self.n_replans = int(round(c.episode_s / 0.05))
         self.mesh = parallel.batch_mesh() if mesh is None else mesh
         parallel.check_divisible(c.batch, self.mesh)

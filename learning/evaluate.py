@@ -105,8 +105,7 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     ids = np.arange(n)
     p = ids % len(points["t"])
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(ids)
-    col = collect.CollectConfig(gait=cfg.gait).resolved()  # the collection's scales
-    fn = _perturb_fn(kinematics(env), col.scales.scaled(col.scale))
+    fn = _perturb_fn(kinematics(env), collect.CollectConfig(gait=cfg.gait).perturb_scales())
     k, q, v, ok = jax.device_get(fn(
         keys, *(jnp.asarray(points[f][p], jnp.float32) for f in ("q", "v", "contact")),
         jnp.float32(cfg.scale)))

@@ -117,11 +117,10 @@ def test_evaluation_perturbs_at_the_collection_scale(env, points):
     pushed a foot into the floor)."""
     cfg = E.EvalConfig(episodes=2, seconds=0.05, scale=1.0, seed=3)
     starts = E.perturbed_starts(env, points, cfg)
-    col = collect.CollectConfig(gait="trot").resolved()
     k_p, _ = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(3), 0))
     q1, v1, _ = P.perturbed_start(E.kinematics(env), k_p, jnp.asarray(points["q"][0]),
                                   jnp.asarray(points["v"][0]), jnp.asarray(points["contact"][0]),
-                                  col.scales.scaled(col.scale), 1.0)
+                                  collect.CollectConfig(gait="trot").perturb_scales(), 1.0)
     np.testing.assert_allclose(starts["q"][0], q1, atol=1e-5)
     np.testing.assert_allclose(starts["v"][0], v1, atol=1e-5)
     assert np.abs(starts["v"][0]).max() > 1e-4  # it did perturb
