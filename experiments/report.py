@@ -160,10 +160,10 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     vids = []
     for g in gaits:
         try:
-            ev_info = json.loads((work / g / "evaluate.json").read_text())
+            info = json.loads((work / g / "videos" / "videos.json").read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             continue
-        vids += [(g, label, v) for label, v in ev_info.get("videos", {}).items()]
+        vids += [(g, label, v) for label, v in info.items()]
     if vids:
         out += ["## Videos", "", "One episode each, rendered with MuJoCo (not in git: "
                 "`experiments.reproduce` writes them into its work folder).", "",

@@ -262,16 +262,13 @@ FAILING_CANDIDATES = ("torque/estimator", "torque/state", "pd/end_to_end", "stru
 
 
 def _videos(run: Run, env, gait: str, res: dict) -> dict:
-    """MP4s (GIF without ffmpeg) of one episode each of the expert, the PD policy with the
-    estimator and one failing policy -> WORK/GAIT/videos/ (not in git). {} when this
-    machine cannot render (no OpenGL backend)."""
+    """Pick one episode each of the expert, the PD policy with the estimator and one
+    failing policy, save their trajectories (WORK/GAIT/videos/episodes.npz, small) and
+    render them if this machine can (render_videos). A machine without OpenGL (a GPU
+    box without its GL libraries) leaves the rendering to a later `--stages figures`
+    run on one that has it."""
     import numpy as np
 
-    from mjx_solo import render
-
-    if not render.can_render():
-        log(f"{gait}: no OpenGL backend here (MUJOCO_GL=egl or osmesa): no videos")
-        return {}
     valid = np.asarray(res["starts"]["valid"])
     picks = {}
     for name in ("expert", "pd/estimator"):
@@ -283,18 +280,50 @@ def _videos(run: Run, env, gait: str, res: dict) -> dict:
         if fail is not None and fail.any():
             picks[f"failing {name}"] = int(np.argmax(fail))
             break
-    model, every = env.mj_model, max(1, 20 // _eval_config(run, gait).log_every)
-    out = {}
-    for label, i in picks.items():
+    d = run.gait_dir(gait) / "videos"
+    d.mkdir(parents=True, exist_ok=True)
+    meta = {}
+    arrays = {}
+    for k, (label, i) in enumerate(picks.items()):
         name = label.removeprefix("failing ")
-        q = np.asarray(res["logs"][name].q[i])
-        frames = render.render_frames(model, q, every=every)
-        path = render.write_video(run.gait_dir(gait) / "videos" /
-                                  f"{label.replace('/', '_').replace(' ', '_')}.mp4",
-                                  frames, fps=50)
-        out[label] = dict(path=str(path), episode=i,
-                          success=bool(res["metrics"][name]["success"][i]))
-        log(f"{gait}: video of {label} (episode {i}): {path}")
+        arrays[f"q{k}"] = np.asarray(res["logs"][name].q[i], np.float32)
+        meta[label] = dict(key=f"q{k}", episode=i,
+                           success=bool(res["metrics"][name]["success"][i]))
+    np.savez(d / "episodes.npz", **arrays)
+    every = max(1, 20 // _eval_config(run, gait).log_every)
+    (d / "episodes.json").write_text(json.dumps(dict(every=every, picks=meta), indent=1))
+    return render_videos(run, gait, env.mj_model)
+
+
+def render_videos(run: Run, gait: str, model=None) -> dict:
+    """Render WORK/GAIT/videos/episodes.npz to MP4s (GIF without ffmpeg); writes and
+    returns {label: {path, episode, success}} (also in videos.json); {} when this machine
+    cannot render or nothing was saved."""
+    import numpy as np
+
+    from mjx_solo import render
+
+    d = run.gait_dir(gait) / "videos"
+    if not (d / "episodes.json").exists():
+        return {}
+    if not render.can_render():
+        log(f"{gait}: no OpenGL backend here (MUJOCO_GL=egl or osmesa): videos left for "
+            "a later `--stages figures` run")
+        return {}
+    if model is None:
+        from mjx_solo.env import SoloEnv
+
+        model = SoloEnv().mj_model
+    info = json.loads((d / "episodes.json").read_text())
+    out = {}
+    with np.load(d / "episodes.npz") as z:
+        for label, m in info["picks"].items():
+            frames = render.render_frames(model, z[m["key"]], every=info["every"])
+            path = render.write_video(d / f"{label.replace('/', '_').replace(' ', '_')}.mp4",
+                                      frames, fps=50)
+            out[label] = dict(path=str(path), episode=m["episode"], success=m["success"])
+            log(f"{gait}: video of {label} (episode {m['episode']}): {path}")
+    (d / "videos.json").write_text(json.dumps(out, indent=1))
     return out
 
 
@@ -436,6 +465,11 @@ def main(argv=None) -> None:
     write_results(run)
     if "figures" in args.stages:
         from experiments import figures
+
+        for g in run.gaits:  # episodes saved where no GL backend was (GPU machine)
+            d = run.gait_dir(g) / "videos"
+            if (d / "episodes.json").exists() and not (d / "videos.json").exists():
+                render_videos(run, g)
 
         figures.make_all(run.work, run.gaits, run.results)
     if "report" in args.stages:

@@ -1,0 +1,117 @@
+"""Training speed: seconds per epoch of each network at the paper's size (batch 64,
+264,450 samples), against the scan unroll and the number of networks vmapped together.
+
+    python -m experiments.bench_train                       # GPU: paper size
+    python -m experiments.bench_train --samples 20000 --epochs 2 --unrolls 1 4   # CPU
+
+The data are synthetic (random values of the schema's shapes): only the speed is
+measured. One epoch is one jitted lax.scan over its minibatches (learning.train); the
+first epoch compiles and is timed apart (`compile_s`), then --epochs epochs are timed
+(`epoch_s`, median). `steps_per_s` counts minibatch steps summed over the vmapped
+networks; `paper_500_epochs_s` = 500 x epoch_s, the time of the paper's 500 epochs.
+`xla_flags` records the XLA_FLAGS of the process, so runs with other compiler flags
+(e.g. CUDA graphs for loops) can be compared: run the script once per setting.
+Rows {device, network, unroll, networks, epoch_s, steps_per_s, compile_s, xla_flags}
+go to experiments/results/bench_train.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+# name -> (network, action space) as trained by experiments.reproduce
+NETWORKS = {"policy_torque": ("policy", "torque"), "policy_structured": ("policy", "structured"),
+            "policy_pd": ("policy", "pd"), "estimator": ("estimator", "pd"),
+            "end_to_end": ("end_to_end", "pd")}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--networks", nargs="+", default=["policy_pd", "estimator", "end_to_end"],
+                   choices=list(NETWORKS))
+    p.add_argument("--unrolls", type=int, nargs="+", default=[1, 8])
+    p.add_argument("--vmapped", type=int, nargs="+", default=[1],
+                   help="networks (seeds) trained together by vmap")
+    p.add_argument("--samples", type=int, default=264_450)
+    p.add_argument("--epochs", type=int, default=3, help="timed epochs after the first")
+    p.add_argument("--label", default="", help="free text stored with the rows")
+    p.add_argument("--no-write", action="store_true")
+    return p.parse_args(argv)
+
+
+def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int) -> dict:
+    import numpy as np
+
+    from learning import train as T
+
+    network, space = NETWORKS[name]
+    cfg = T.TrainConfig(network=network, action_space=space, unroll=unroll, epochs=1)
+    seeds = tuple(range(vmapped))
+    init, _, epoch_fn = T._compiled(T._static(cfg))
+    d, *_ = T.prepare(cfg, data)
+    state, seeds_arr = init(np.asarray(seeds, np.uint32)), np.asarray(seeds, np.uint32)
+    t0 = time.perf_counter()
+    state, tr, _ = epoch_fn(state, seeds_arr, 0, d)
+    np.asarray(tr)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for e in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        state, tr, _ = epoch_fn(state, seeds_arr, e, d)
+        np.asarray(tr)  # waits for the epoch
+        times.append(time.perf_counter() - t0)
+    epoch_s = statistics.median(times)
+    steps = d.x_train.shape[0] // cfg.batch_size
+    return dict(network=name, unroll=unroll, networks=vmapped,
+                samples=int(data["state"].shape[0] * data["state"].shape[1]),
+                steps_per_epoch=steps, epoch_s=round(epoch_s, 4),
+                steps_per_s=round(vmapped * steps / epoch_s, 1),
+                paper_500_epochs_s=round(500 * epoch_s, 1), compile_s=round(compile_s, 2))
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    from experiments.bench_scaling import synthetic_dataset
+    from experiments.results_io import device_name, markdown_table
+
+    dev, flags = device_name(), os.environ.get("XLA_FLAGS", "")
+    data = synthetic_dataset(args.samples)
+    rows = []
+    for name in args.networks:
+        for unroll in args.unrolls:
+            for k in args.vmapped:
+                r = measure(name, unroll, k, data, args.epochs)
+                rows.append(dict(device=dev, **r, xla_flags=flags, label=args.label))
+                print(f"{name} unroll {unroll} x{k}: {r['epoch_s']:.3f} s/epoch, "
+                      f"{r['steps_per_s']:.0f} steps/s, compile {r['compile_s']:.1f} s",
+                      flush=True)
+    print(markdown_table(rows, ["device", "network", "unroll", "networks", "epoch_s", "steps_per_s",
+                       "paper_500_epochs_s", "compile_s", "label"]))
+    if not args.no_write:
+        _write(rows, dev, flags)
+
+
+def _write(rows, dev, flags) -> None:
+    """Merge with the file's rows of other devices or other flag settings."""
+    import json
+
+    from experiments.results_io import RESULTS, write_results
+
+    old = []
+    path = RESULTS / "bench_train.json"
+    if path.exists():
+        try:
+            old = [r for r in json.loads(path.read_text())["rows"]
+                   if r.get("device") == dev and r.get("xla_flags", "") != flags]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            old = []
+    print(f"wrote {write_results('bench_train', old + rows)}")
+
+
+if __name__ == "__main__":
+    main()
