@@ -173,10 +173,13 @@ def stage_train(run: Run, gait: str) -> dict:
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), run.gait_dir(gait) / "nets" / name,
                                log_every=max(1, s.epochs // 10))
-        dt = time.perf_counter() - t0
+        # training time from the per-epoch wall times, so a run resumed over several
+        # calls still counts every epoch once (plus one compile per call)
+        dt = float(sum(res.curves.get("epoch_s", []))) or time.perf_counter() - t0
         total += dt
         out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
-                         init_test_loss=res.curves["init_test_loss"])
+                         init_test_loss=res.curves["init_test_loss"],
+                         wall_this_call=time.perf_counter() - t0)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n)
 

@@ -282,8 +282,9 @@ def _restore(run: _Run, template: TrainState):
     except Exception as e:  # orbax raises several types for damaged files
         raise ValueError(f"{run.dir}: corrupt checkpoint at epoch {run.step}: {e!r}") from e
     curves = dict(out["curves"])
-    for k in ("epoch", "train_loss", "test_loss"):
-        curves[k] = curves[k][: run.step]
+    for k in ("epoch", "train_loss", "test_loss", "epoch_s"):
+        if k in curves:
+            curves[k] = curves[k][: run.step]
     return out["state"], curves
 
 
@@ -325,7 +326,7 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     run = _open_run(out_dir, config, seeds) if out_dir is not None else None
     data, in_n, out_n, _, _ = prepare(config, arrays, run and run.norms)
     state = init(seeds_arr)
-    start, curves = 0, {"epoch": [], "train_loss": [], "test_loss": []}
+    start, curves = 0, {"epoch": [], "train_loss": [], "test_loss": [], "epoch_s": []}
     if run is not None:
         state, curves = _restore(run, state)
         start = run.step
@@ -341,11 +342,14 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
         curves["init_test_loss"] = np.asarray(test_loss(state, data)).tolist()
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
     t_start = time.perf_counter()
+    curves.setdefault("epoch_s", [])
     for e in range(start, end):
+        t_e = time.perf_counter()
         state, tr, te = epoch_fn(state, seeds_arr, e, data)
         curves["epoch"].append(e + 1)
         curves["train_loss"].append(np.asarray(tr).tolist())  # waits for the epoch
         curves["test_loss"].append(np.asarray(te).tolist())
+        curves["epoch_s"].append(round(time.perf_counter() - t_e, 4))  # 1st: + compile
         if e == start:  # the first epoch compiles; rate and ETA count from its end
             t0 = time.perf_counter()
         done = e + 1 - start

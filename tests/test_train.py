@@ -114,6 +114,8 @@ def test_checkpoint_resume_equals_uninterrupted(data, tmp_path):
     assert part.epoch == 3 and T.load(out).epoch == 3
     resumed = T.train_many(cfg, data, seeds=(0, 1), out_dir=out, verbose=False)
     assert resumed.epoch == 6 and resumed.curves["epoch"] == [1, 2, 3, 4, 5, 6]
+    # every epoch's wall time counted once across the two calls (the training time)
+    assert len(resumed.curves["epoch_s"]) == 6 and min(resumed.curves["epoch_s"]) > 0
     assert _max_diff(resumed.variables, full.variables) == 0.0
     assert resumed.curves["test_loss"] == full.curves["test_loss"]
     loaded = T.load(out)
