@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -86,6 +87,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="rerun these stages even if their markers exist")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, default=None, help="override the training epochs")
+    p.add_argument("--train-procs", type=int, default=1,
+                   help="train this many networks side by side in processes (a GPU: 5)")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
     return p.parse_args(argv)
@@ -108,6 +111,9 @@ class Run:
                                         else ROOT / "results")
         self.redo = set(args.redo)
         self.seed = args.seed
+        self.train_procs = args.train_procs
+        if self.train_procs < 1:
+            raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -164,24 +170,73 @@ def stage_train(run: Run, gait: str) -> dict:
     from learning import store, train
 
     s = run.scale
-    arrays = store.load(run.gait_dir(gait) / "data")
-    out, total = {}, 0.0
+    data_dir, nets = run.gait_dir(gait) / "data", run.gait_dir(gait) / "nets"
+    arrays = store.load(data_dir)
+    if run.train_procs > 1:
+        _train_in_processes(run, gait, data_dir, nets)
+    out, total, t_stage = {}, 0.0, time.perf_counter()
     for name, network, space in NETWORKS:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll)
         log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
-        res = train.train_many(cfg, arrays, (run.seed,), run.gait_dir(gait) / "nets" / name,
+        res = train.train_many(cfg, arrays, (run.seed,), nets / name,
                                log_every=max(1, s.epochs // 10))
         # training time from the per-epoch wall times, so a run resumed over several
         # calls still counts every epoch once (plus one compile per call)
         dt = float(sum(res.curves.get("epoch_s", []))) or time.perf_counter() - t0
-        total += dt
         out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
                          init_test_loss=res.curves["init_test_loss"],
                          wall_this_call=time.perf_counter() - t0)
+        # side by side in processes the networks' times overlap: the stage takes the
+        # longest of them; one after the other, their sum
+        total = max(total, dt) if run.train_procs > 1 else total + dt
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
-    return dict(seconds=total, networks=out, samples=n)
+    return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
+                wall_this_call=time.perf_counter() - t_stage)
+
+
+def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None:
+    """Train the networks side by side, `run.train_procs` processes at a time, each
+    `python -m learning.cli train` into the run directory stage_train reads (so a later
+    sequential call finds them finished, or resumes them). On one GPU the processes
+    share it: each minibatch step of batch 64 leaves the GPU mostly idle, so several
+    trainings fill it. Logs: NETS/NAME.log."""
+    import subprocess
+
+    s = run.scale
+    nets.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
+    todo, running, failed = list(NETWORKS), {}, []
+    while todo or running:
+        while todo and len(running) < run.train_procs:
+            name, network, space = todo.pop(0)
+            cmd = [sys.executable, "-m", "learning.cli", "train", "--data", str(data_dir),
+                   "--network", network, "--action-space", space, "--epochs", str(s.epochs),
+                   "--batch-size", str(s.batch_size), "--seeds", str(run.seed),
+                   "--unroll", str(s.unroll), "--out", str(nets / name)]
+            f = open(nets / f"{name}.log", "a")
+            running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                              env=env), f)
+            log(f"{gait}: train {name} in a process of its own (log {nets / name}.log)")
+        time.sleep(10)
+        for name in list(running):
+            p, f = running[name]
+            if p.poll() is None:
+                continue
+            f.close()
+            del running[name]
+            tail = (nets / f"{name}.log").read_text().strip().splitlines()[-1:]
+            log(f"{gait}: {name} finished (exit {p.returncode}) {' '.join(tail)[:160]}")
+            if p.returncode:
+                failed.append(name)
+        if running and int(time.time()) % 60 < 10:
+            for name in running:
+                last = [ln for ln in (nets / f"{name}.log").read_text().splitlines()
+                        if ln.startswith("epoch")][-1:]
+                log(f"{gait}: {name}: {' '.join(last) or 'compiling'}")
+    if failed:
+        raise RuntimeError(f"{gait}: training failed for {failed}; see their logs in {nets}")
 
 
 def _controllers(run: Run, env, gait: str) -> dict:
