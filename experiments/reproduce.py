@@ -202,12 +202,25 @@ def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None
     sequential call finds them finished, or resumes them). On one GPU the processes
     share it: each minibatch step of batch 64 leaves the GPU mostly idle, so several
     trainings fill it. Logs: NETS/NAME.log."""
-    import subprocess
 
-    s = run.scale
     nets.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
     todo, running, failed = list(NETWORKS), {}, []
+    try:
+        _supervise(run, gait, data_dir, nets, env, todo, running, failed)
+    finally:  # interrupted (time limit, SIGTERM): stop the trainings too; they resume
+        for p, f in running.values():
+            p.terminate()
+            p.wait()
+            f.close()
+    if failed:
+        raise RuntimeError(f"{gait}: training failed for {failed}; see their logs in {nets}")
+
+
+def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
+    import subprocess
+
+    s = run.scale
     while todo or running:
         while todo and len(running) < run.train_procs:
             name, network, space = todo.pop(0)
@@ -235,8 +248,6 @@ def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None
                 last = [ln for ln in (nets / f"{name}.log").read_text().splitlines()
                         if ln.startswith("epoch")][-1:]
                 log(f"{gait}: {name}: {' '.join(last) or 'compiling'}")
-    if failed:
-        raise RuntimeError(f"{gait}: training failed for {failed}; see their logs in {nets}")
 
 
 def _controllers(run: Run, env, gait: str) -> dict:
@@ -499,6 +510,11 @@ def write_results(run: Run) -> None:
 
 
 def main(argv=None) -> None:
+    import signal
+
+    # a time limit's SIGTERM unwinds like Ctrl-C: finished stages are kept, training
+    # processes are stopped, and the next run resumes
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     args = parse(argv)
     run = Run(args)
     from experiments.results_io import device_name
