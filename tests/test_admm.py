@@ -174,3 +174,17 @@ def test_bad_inputs_raise_clear_errors():
 def test_config_is_hashable_and_static():
     cfg = ocp.default_config("trot")
     assert hash(cfg) == hash(replace(cfg))
+
+
+def test_spd_inverse_matches_numpy():
+    """The Riccati sweep's unpivoted Gauss-Jordan inverse, on SPD matrices of the sweep's
+    kind (a large diagonal penalty plus a PSD cost-to-go), float64 and float32."""
+    rng = np.random.default_rng(0)
+    for dtype, rtol in ((np.float64, 1e-10), (np.float32, 1e-4)):
+        for _ in range(5):
+            B = rng.normal(size=(9, 9))
+            A = np.diag(rng.uniform(1e3, 1e5, 9)) + 100.0 * B @ B.T
+            with jax.enable_x64(dtype == np.float64):
+                got = np.asarray(admm.spd_inverse(jnp.asarray(A, dtype)))
+            want = np.linalg.inv(A)
+            np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
