@@ -95,6 +95,8 @@ def spd_inverse(A):
     pivot is positive and elimination without pivoting is as stable as Cholesky. It
     replaces jnp.linalg.inv (an LU custom call per matrix) in the Riccati sweep: the
     same solution, and a jump solve on 2 CPU cores 4.28 -> 3.12 ms (trot 2.34 -> 1.47)."""
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"spd_inverse takes one square matrix (vmap for a batch), got {A.shape}")
     n = A.shape[-1]
     M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], -1)
     for k in range(n):

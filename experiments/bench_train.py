@@ -41,7 +41,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--epochs", type=int, default=3, help="timed epochs after the first")
     p.add_argument("--label", default="", help="free text stored with the rows")
     p.add_argument("--no-write", action="store_true")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.epochs < 1 or a.samples < 1 or min(a.unrolls) < 1 or min(a.vmapped) < 1:
+        p.error("--epochs, --samples, --unrolls and --vmapped must be >= 1")
+    return a
 
 
 def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int) -> dict:
@@ -96,18 +99,22 @@ def main(argv=None) -> None:
         _write(rows, dev, flags)
 
 
+KEY = ("network", "unroll", "networks", "samples", "xla_flags", "label")
+
+
 def _write(rows, dev, flags) -> None:
-    """Merge with the file's rows of other devices or other flag settings."""
+    """Merge: this device's earlier rows of other settings (KEY) are kept; other
+    devices' rows are kept by write_results."""
     import json
 
     from experiments.results_io import RESULTS, write_results
 
-    old = []
+    old, new = [], {tuple(r.get(k) for k in KEY) for r in rows}
     path = RESULTS / "bench_train.json"
     if path.exists():
         try:
             old = [r for r in json.loads(path.read_text())["rows"]
-                   if r.get("device") == dev and r.get("xla_flags", "") != flags]
+                   if r.get("device") == dev and tuple(r.get(k) for k in KEY) not in new]
         except (json.JSONDecodeError, KeyError, TypeError):
             old = []
     print(f"wrote {write_results('bench_train', old + rows)}")

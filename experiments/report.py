@@ -159,10 +159,16 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
         out += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     vids = []
     for g in gaits:
-        try:
-            info = json.loads((work / g / "videos" / "videos.json").read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            continue
+        info = {}
+        for path, key in ((work / g / "videos" / "videos.json", None),
+                          (work / g / "evaluate.json", "videos")):  # older runs: here
+            try:
+                info = json.loads(path.read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                continue
+            info = info.get(key, {}) if key else info
+            if info:
+                break
         vids += [(g, label, v) for label, v in info.items()]
     if vids:
         out += ["## Videos", "", "One episode each, rendered with MuJoCo (not in git: "

@@ -172,9 +172,10 @@ def stage_train(run: Run, gait: str) -> dict:
     s = run.scale
     data_dir, nets = run.gait_dir(gait) / "data", run.gait_dir(gait) / "nets"
     arrays = store.load(data_dir)
+    t_stage = time.perf_counter()
     if run.train_procs > 1:
         _train_in_processes(run, gait, data_dir, nets)
-    out, total, t_stage = {}, 0.0, time.perf_counter()
+    out, times = {}, []
     for name, network, space in NETWORKS:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll)
@@ -182,18 +183,35 @@ def stage_train(run: Run, gait: str) -> dict:
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
                                log_every=max(1, s.epochs // 10))
+        wall = time.perf_counter() - t0
         # training time from the per-epoch wall times, so a run resumed over several
-        # calls still counts every epoch once (plus one compile per call)
-        dt = float(sum(res.curves.get("epoch_s", []))) or time.perf_counter() - t0
+        # calls still counts every epoch once (plus one compile per call); a run
+        # checkpointed before epoch_s existed has no complete record: this call's wall
+        ep = res.curves.get("epoch_s", [])
+        complete = len(ep) == len(res.curves["epoch"]) and len(ep) > 0
+        dt = float(sum(ep)) if complete else wall
+        times.append(dt)
         out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
-                         init_test_loss=res.curves["init_test_loss"],
-                         wall_this_call=time.perf_counter() - t0)
-        # side by side in processes the networks' times overlap: the stage takes the
-        # longest of them; one after the other, their sum
-        total = max(total, dt) if run.train_procs > 1 else total + dt
+                         init_test_loss=res.curves["init_test_loss"], wall_this_call=wall,
+                         time_complete=complete)
+    # all five side by side in processes: the stage takes the longest of them; in
+    # fewer processes or one after the other, the sum (an upper bound with 2-4)
+    total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
                 wall_this_call=time.perf_counter() - t_stage)
+
+
+def _die_with_parent() -> None:
+    """preexec_fn of the training processes: on Linux they get SIGTERM when the parent
+    dies, even by SIGKILL, so no orphan keeps writing into a run directory."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None:
@@ -202,25 +220,36 @@ def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None
     sequential call finds them finished, or resumes them). On one GPU the processes
     share it: each minibatch step of batch 64 leaves the GPU mostly idle, so several
     trainings fill it. Logs: NETS/NAME.log."""
+    import signal
+    import subprocess
 
     nets.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     todo, running, failed = list(NETWORKS), {}, []
     try:
         _supervise(run, gait, data_dir, nets, env, todo, running, failed)
     finally:  # interrupted (time limit, SIGTERM): stop the trainings too; they resume
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second signal must not cut this
         for p, f in running.values():
             p.terminate()
-            p.wait()
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
             f.close()
     if failed:
         raise RuntimeError(f"{gait}: training failed for {failed}; see their logs in {nets}")
 
 
+def _log_lines(path: Path) -> list[str]:
+    return path.read_text(errors="replace").splitlines() if path.exists() else []
+
+
 def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
     import subprocess
 
-    s = run.scale
+    s, last_report = run.scale, time.monotonic()
     while todo or running:
         while todo and len(running) < run.train_procs:
             name, network, space = todo.pop(0)
@@ -230,7 +259,7 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
                    "--unroll", str(s.unroll), "--out", str(nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                              env=env), f)
+                                              env=env, preexec_fn=_die_with_parent), f)
             log(f"{gait}: train {name} in a process of its own (log {nets / name}.log)")
         time.sleep(10)
         for name in list(running):
@@ -239,13 +268,14 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
                 continue
             f.close()
             del running[name]
-            tail = (nets / f"{name}.log").read_text().strip().splitlines()[-1:]
+            tail = _log_lines(nets / f"{name}.log")[-1:]
             log(f"{gait}: {name} finished (exit {p.returncode}) {' '.join(tail)[:160]}")
             if p.returncode:
                 failed.append(name)
-        if running and int(time.time()) % 60 < 10:
+        if running and time.monotonic() - last_report >= 60:
+            last_report = time.monotonic()
             for name in running:
-                last = [ln for ln in (nets / f"{name}.log").read_text().splitlines()
+                last = [ln for ln in _log_lines(nets / f"{name}.log")
                         if ln.startswith("epoch")][-1:]
                 log(f"{gait}: {name}: {' '.join(last) or 'compiling'}")
 
@@ -349,8 +379,11 @@ def _videos(run: Run, env, gait: str, res: dict) -> dict:
         if fail is not None and fail.any():
             picks[f"failing {name}"] = int(np.argmax(fail))
             break
+    from experiments.results_io import atomic_write_text
+
     d = run.gait_dir(gait) / "videos"
     d.mkdir(parents=True, exist_ok=True)
+    (d / "videos.json").unlink(missing_ok=True)  # a redone evaluation: render anew
     meta = {}
     arrays = {}
     for k, (label, i) in enumerate(picks.items()):
@@ -360,7 +393,7 @@ def _videos(run: Run, env, gait: str, res: dict) -> dict:
                            success=bool(res["metrics"][name]["success"][i]))
     np.savez(d / "episodes.npz", **arrays)
     every = max(1, 20 // _eval_config(run, gait).log_every)
-    (d / "episodes.json").write_text(json.dumps(dict(every=every, picks=meta), indent=1))
+    atomic_write_text(d / "episodes.json", json.dumps(dict(every=every, picks=meta), indent=1))
     return render_videos(run, gait, env.mj_model)
 
 
@@ -516,6 +549,8 @@ def main(argv=None) -> None:
     # processes are stopped, and the next run resumes
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     args = parse(argv)
+    if args.train_procs > 1:  # leave the GPU's memory to the training processes
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     run = Run(args)
     from experiments.results_io import device_name
 
@@ -543,7 +578,10 @@ def main(argv=None) -> None:
         for g in run.gaits:  # episodes saved where no GL backend was (GPU machine)
             d = run.gait_dir(g) / "videos"
             if (d / "episodes.json").exists() and not (d / "videos.json").exists():
-                render_videos(run, g)
+                try:
+                    render_videos(run, g)
+                except Exception as e:  # noqa: BLE001 - videos must not stop the figures
+                    log(f"{g}: rendering the videos failed ({e!r}); figures go on")
 
         figures.make_all(run.work, run.gaits, run.results)
     if "report" in args.stages:

@@ -341,6 +341,10 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     if "init_test_loss" not in curves:
         curves["init_test_loss"] = np.asarray(test_loss(state, data)).tolist()
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
+    if start > end and verbose:
+        tqdm.write(f"{out_dir}: already trained {start} epochs (asked for {config.epochs}); "
+                   "keeping its latest checkpoint")
+    end = max(start, end)  # a run trained further than asked: report what it holds
     t_start = time.perf_counter()
     curves.setdefault("epoch_s", [])
     for e in range(start, end):

@@ -128,6 +128,8 @@ def test_checkpoint_resume_equals_uninterrupted(data, tmp_path):
     # a finished run: nothing more to do; a longer one continues
     again = T.train_many(cfg, data, seeds=(0, 1), out_dir=out, verbose=False)
     assert again.epoch == 6 and _max_diff(again.variables, full.variables) == 0.0
+    fewer = T.train_many(replace(cfg, epochs=2), data, seeds=(0, 1), out_dir=out, verbose=False)
+    assert fewer.epoch == 6 and _max_diff(fewer.variables, full.variables) == 0.0
     with pytest.raises(ValueError, match="another run"):
         T.train_many(replace(cfg, lr=1e-3), data, seeds=(0, 1), out_dir=out, verbose=False)
     with pytest.raises(ValueError, match="another run"):
