@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
@@ -48,28 +47,18 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int) -> dict:
-    import numpy as np
-
+    """1 + `epochs` epochs of learning.train.train_many, timed by its own per-epoch wall
+    times (curves["epoch_s"]; the first includes the compile)."""
     from learning import train as T
 
     network, space = NETWORKS[name]
-    cfg = T.TrainConfig(network=network, action_space=space, unroll=unroll, epochs=1)
-    seeds = tuple(range(vmapped))
-    init, _, epoch_fn = T._compiled(T._static(cfg))
-    d, *_ = T.prepare(cfg, data)
-    state, seeds_arr = init(np.asarray(seeds, np.uint32)), np.asarray(seeds, np.uint32)
-    t0 = time.perf_counter()
-    state, tr, _ = epoch_fn(state, seeds_arr, 0, d)
-    np.asarray(tr)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for e in range(1, epochs + 1):
-        t0 = time.perf_counter()
-        state, tr, _ = epoch_fn(state, seeds_arr, e, d)
-        np.asarray(tr)  # waits for the epoch
-        times.append(time.perf_counter() - t0)
+    cfg = T.TrainConfig(network=network, action_space=space, unroll=unroll, epochs=1 + epochs)
+    res = T.train_many(cfg, data, tuple(range(vmapped)), verbose=False)
+    compile_s, times = res.curves["epoch_s"][0], res.curves["epoch_s"][1:]
     epoch_s = statistics.median(times)
-    steps = d.x_train.shape[0] // cfg.batch_size
+    k, t = data["state"].shape[:2]
+    train_idx, _ = T.split_rollouts(k, cfg.test_fraction, cfg.split_seed)
+    steps = len(train_idx) * t // cfg.batch_size
     return dict(network=name, unroll=unroll, networks=vmapped,
                 samples=int(data["state"].shape[0] * data["state"].shape[1]),
                 steps_per_epoch=steps, epoch_s=round(epoch_s, 4),
