@@ -368,6 +368,8 @@ def _videos(run: Run, env, gait: str, res: dict) -> dict:
     run on one that has it."""
     import numpy as np
 
+    from experiments.results_io import atomic_write_text
+
     valid = np.asarray(res["starts"]["valid"])
     picks = {}
     for name in ("expert", "pd/estimator"):
@@ -379,8 +381,6 @@ def _videos(run: Run, env, gait: str, res: dict) -> dict:
         if fail is not None and fail.any():
             picks[f"failing {name}"] = int(np.argmax(fail))
             break
-    from experiments.results_io import atomic_write_text
-
     d = run.gait_dir(gait) / "videos"
     d.mkdir(parents=True, exist_ok=True)
     (d / "videos.json").unlink(missing_ok=True)  # a redone evaluation: render anew
@@ -403,6 +403,7 @@ def render_videos(run: Run, gait: str, model=None) -> dict:
     cannot render or nothing was saved."""
     import numpy as np
 
+    from experiments.results_io import atomic_write_text
     from mjx_solo import render
 
     d = run.gait_dir(gait) / "videos"
@@ -425,7 +426,7 @@ def render_videos(run: Run, gait: str, model=None) -> dict:
                                       frames, fps=50)
             out[label] = dict(path=str(path), episode=m["episode"], success=m["success"])
             log(f"{gait}: video of {label} (episode {m['episode']}): {path}")
-    (d / "videos.json").write_text(json.dumps(out, indent=1))
+    atomic_write_text(d / "videos.json", json.dumps(out, indent=1))
     return out
 
 
