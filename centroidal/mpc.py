@@ -189,7 +189,7 @@ class Expert:
         return self.action(plan, state)[0]
 
     def rollout(self, state: EnvState, mpc: MPCState, command, n_replans: int,
-                log_every: int = 1, record=None):
+                log_every: int = 1, record=None, driver=None):
         """n_replans periods of 0.05 s (replan, then 50 steps of 1 ms) for one robot.
         Returns the final env and MPC states and the Trajectory. Not jitted here: jit
         (and vmap) the caller, e.g. jax.jit(jax.vmap(expert.rollout, ...)).
@@ -197,22 +197,32 @@ class Expert:
         record(state, action) -> (state, pytree), if given, is called at every 1 ms
         step before the torque is applied (action as from `action`; it may advance the
         state's sensor noise key); its outputs, stacked over all n_replans * 50 steps,
-        are Trajectory.records."""
+        are Trajectory.records.
+
+        driver = (carry0, fn), if given, decides the torque that is applied while the
+        expert keeps planning and acting from the states it leads to (the expert as the
+        interactive teacher of DAgger): fn(carry, state, action, rec) -> (tau (12,),
+        carry), called after record (rec: its output, () without one). The plan still
+        replans every 50 ms from the measured state; Trajectory.tau is then the applied
+        torque, the expert's own being in `action` (and what record saw)."""
         env, n = self.env, self.steps_per_replan
         if n % log_every:
             raise ValueError(f"log_every must divide {n}, got {log_every}")
         command = check_array("command", command, (3,))
         delay = self.config.delay_ms
 
+        dcarry0, drive = (None, None) if driver is None else driver
+
         def ms_step(carry, i):
-            s, plan_old, plan_new, failed = carry
+            s, plan_old, plan_new, failed, dc = carry
             plan = plan_new if delay == 0 else jax.tree.map(
                 lambda a, b: jnp.where(i < delay, a, b), plan_old, plan_new)
             act = self.action(plan, s)
             s, rec = (s, ()) if record is None else record(s, act)
-            s = env.step(s, act[0])
+            tau, dc = (act[0], dc) if drive is None else drive(dc, s, act, rec)
+            s = env.step(s, tau)
             failed = failed | env.failure(s)
-            return (s, plan_old, plan_new, failed), (act[0], rec)
+            return (s, plan_old, plan_new, failed, dc), (tau, rec)
 
         def log_block(carry, i0):
             carry, (taus, recs) = jax.lax.scan(ms_step, carry, i0 + jnp.arange(log_every))
@@ -221,19 +231,19 @@ class Expert:
             return carry, (row, recs)
 
         def period(carry, _):
-            s, mpc, failed = carry
+            s, mpc, failed, dc = carry
             mpc, old = self.replan(mpc, s, command)
-            (s, _, _, failed), rows = jax.lax.scan(
-                log_block, (s, old, mpc.plan, failed), jnp.arange(0, n, log_every))
+            (s, _, _, failed, dc), rows = jax.lax.scan(
+                log_block, (s, old, mpc.plan, failed, dc), jnp.arange(0, n, log_every))
             rows, recs = rows
             recs = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
             per = (mpc.plan.f[0], mpc.plan.contact[0], mpc.admm_iters, mpc.admm_converged,
                    mpc.ilqr_iters, mpc.ilqr_converged)
-            return (s, mpc, failed), (rows, per, recs)
+            return (s, mpc, failed, dc), (rows, per, recs)
 
         failed0 = env.failure(state)
-        (state, mpc, _), (rows, per, recs) = jax.lax.scan(
-            period, (state, mpc, failed0), None, n_replans)
+        (state, mpc, _, _), (rows, per, recs) = jax.lax.scan(
+            period, (state, mpc, failed0, dcarry0), None, n_replans)
         flat = [r.reshape((-1,) + r.shape[2:]) for r in rows]
         recs = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), recs)
         traj = Trajectory(*flat, *per, records=recs)

@@ -126,9 +126,9 @@ def cmd_train(a) -> None:
     from learning import store, train
 
     try:
-        arrays = store.load(a.data)
+        arrays, groups = store.load_aggregate(a.data)
     except (FileNotFoundError, ValueError) as e:
-        _fail(f"--data {a.data}: {e}")
+        _fail(f"--data {' '.join(a.data)}: {e}")
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
               batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0], unroll=a.unroll)
     if a.policy_hidden:
@@ -137,7 +137,10 @@ def cmd_train(a) -> None:
         kw["estimator_hidden"] = tuple(a.estimator_hidden)
     try:
         cfg = train.TrainConfig(**kw)
-        res = train.train_many(cfg, arrays, a.seeds, a.out, stop_after=a.stop_after)
+        res = train.train_many(cfg, arrays, a.seeds, a.out, stop_after=a.stop_after,
+                               groups=groups, init_from=a.init_from)
+    except FileNotFoundError as e:
+        _fail(f"--init-from {a.init_from}: {e}")
     except ValueError as e:
         _fail(str(e))
     print(json.dumps({"out": str(a.out), "epoch": res.epoch,
@@ -218,7 +221,9 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m learning.cli", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train a network on a collected dataset")
-    t.add_argument("--data", required=True, help="dataset directory (learning.collect --out)")
+    t.add_argument("--data", required=True, nargs="+",
+                   help="dataset directory (learning.collect --out); several: their "
+                        "aggregate, each split by rollout on its own (e.g. DAgger rounds)")
     t.add_argument("--network", required=True, choices=["policy", "estimator", "end_to_end"])
     t.add_argument("--action-space", default="pd", choices=["torque", "structured", "pd"])
     t.add_argument("--out", required=True, help="run directory (resumed if it exists)")
@@ -232,6 +237,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")
+    t.add_argument("--init-from", default=None,
+                   help="run directory to fine-tune (its weights and normalizers)")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("evaluate", help="closed-loop evaluation against the expert")
     e.add_argument("--gait", default="trot")

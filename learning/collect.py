@@ -53,6 +53,10 @@ class CollectConfig:
     pd_gains: actions.PDGains = field(default_factory=actions.PDGains)
     expert: MPC.ExpertConfig | None = None  # None: ExpertConfig(gait)
     contact_tol: float = 5e-3  # m: a foot this close to the floor counts as in contact
+    # DAgger (learning.dagger): the applied torque is beta * expert + (1 - beta) * learner,
+    # the recorded action the expert's; 1: the expert drives (Algorithm 1)
+    beta: float = 1.0
+    learner: str = ""  # what the learner is (a run directory), recorded in the manifest
 
     def resolved(self) -> CollectConfig:
         c = self
@@ -68,6 +72,8 @@ class CollectConfig:
         for name in ("nominal_s", "episode_s"):
             if not getattr(c, name) > 0:
                 raise ValueError(f"CollectConfig.{name} must be > 0, got {getattr(c, name)}")
+        if not 0.0 <= c.beta <= 1.0:
+            raise ValueError(f"CollectConfig.beta must be in [0, 1], got {c.beta}")
         if c.skip_s < 0 or c.per_point < 1 or c.batch < 1:
             raise ValueError("CollectConfig needs skip_s >= 0, per_point >= 1, batch >= 1")
         c.scales.scaled(c.scale).validate()
@@ -79,7 +85,10 @@ class CollectConfig:
         return c.scales.scaled(c.scale)
 
     def to_json(self) -> dict:
-        return json_ready(dataclasses.asdict(self.resolved()))
+        d = json_ready(dataclasses.asdict(self.resolved()))
+        if d["beta"] == 1.0:  # the expert alone: the manifest of Algorithm 1 as before
+            del d["beta"], d["learner"]
+        return d
 
 
 def json_ready(x):
@@ -91,10 +100,21 @@ def json_ready(x):
 
 
 class Collector:
-    """Static part of a collection run: environment, expert, nominal start points."""
+    """Static part of a collection run: environment, expert, nominal start points, and
+    for DAgger (config.beta < 1) the learner (a learning.controllers.Controller for the
+    gait) whose torque is mixed into the applied one; the recorded action stays the
+    expert's at the states the mixture visits."""
 
-    def __init__(self, config: CollectConfig, env: SoloEnv | None = None, mesh=None):
+    def __init__(self, config: CollectConfig, env: SoloEnv | None = None, mesh=None,
+                 learner=None):
         self.config = c = config.resolved()
+        if (c.beta < 1.0) != (learner is not None):
+            raise ValueError("a learner is needed exactly when CollectConfig.beta < 1 (got "
+                             f"beta {c.beta} and {'a' if learner is not None else 'no'} "
+                             "learner)")
+        if learner is not None and abs(learner.period - get_gait(c.gait).period) > 1e-9:
+            raise ValueError(f"the learner was built for another gait than {c.gait!r}")
+        self.learner = learner
         self.env = env or SoloEnv()
         self.expert = MPC.Expert(self.env, c.expert)
         self.kin = self.expert.kin
@@ -120,7 +140,8 @@ class Collector:
         b = c.batch
         q0 = jnp.broadcast_to(jnp.asarray(env.q0, jnp.float32), (b, 19))
         args = (jax.random.split(jax.random.PRNGKey(c.seed), b), jnp.zeros(b), q0,
-                jnp.zeros((b, 18)), jnp.zeros((b, 4)), jnp.zeros(b))
+                jnp.zeros((b, 18)), jnp.zeros((b, 4)), jnp.zeros(b),
+                jnp.ones(b))  # beta 1: the expert alone, also for a DAgger collector
         recs, failed, _, plan_contact = jax.device_get(self._batch_fn(
             *parallel.shard_batch(args, self.mesh)))
         if failed[0].any():
@@ -144,7 +165,22 @@ class Collector:
                    pd_target=actions.pd_target(tau, q[7:], v[6:], self.config.pd_gains))
         return s, rec
 
-    def _one(self, key, t0, q, v, contact, scale):
+    def _driver(self, s, beta):
+        """Expert.rollout's driver for DAgger (None without a learner): the learner acts
+        on what the record saw (state, noisy measurement, phase); beta () traced, so
+        the nominal (beta 1) runs in the same compiled rollout."""
+        ln = self.learner
+        if ln is None:
+            return None
+
+        def drive(carry, s, act, rec):
+            tau_l, carry = ln.act_core(carry, rec["state"], rec["meas"], rec["phase"],
+                                       s.data.qpos[7:], s.data.qvel[6:])
+            return beta * act[0] + (1.0 - beta) * tau_l, carry
+
+        return ln.init(s, jnp.mod(s.t, ln.period) / ln.period), drive
+
+    def _one(self, key, t0, q, v, contact, scale, beta):
         """One rollout from q (+) scale * perturbation: (records (T, ...), failed by the
         end of each replan period (R,), start_ok (), planned contacts (R, 4))."""
         k_p, k_env = jax.random.split(key)
@@ -153,7 +189,8 @@ class Collector:
         s = self.env.reset(k_env, q=q1, v=v1).replace(t=t0)
         mpc = self.expert.blank(s, self.command)
         _, _, traj = self.expert.rollout(s, mpc, self.command, self.n_replans, 50,
-                                         record=self._record)
+                                         record=self._record,
+                                         driver=self._driver(s, beta))
         failed = traj.failed.reshape(self.n_replans, -1)[:, -1] | ~start_ok
         return traj.records, failed, start_ok, traj.plan_contact
 
@@ -169,7 +206,7 @@ class Collector:
         p = (ids // c.per_point) % len(pts["t"])
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(c.seed), i))(ids)
         args = (keys, pts["t"][p], pts["q"][p], pts["v"][p], pts["contact"][p],
-                np.full(c.batch, factor, np.float32))
+                np.full(c.batch, factor, np.float32), np.full(c.batch, c.beta, np.float32))
         args = parallel.shard_batch(jax.tree.map(jnp.asarray, args), self.mesh)
         recs, failed, start_ok, _ = jax.device_get(self._batch_fn(*args))
         keep = ~np.asarray(failed)[:, -1]
@@ -182,12 +219,13 @@ class Collector:
 
 
 def collect(config: CollectConfig, out, samples: int, overwrite=False, progress=True,
-            max_batches: int | None = None, collector: Collector | None = None) -> dict:
+            max_batches: int | None = None, collector: Collector | None = None,
+            learner=None) -> dict:
     """Collect batches until `samples` kept samples are stored in `out` (resuming what
     is there); returns the manifest. max_batches stops early (the manifest then stays
     incomplete); collector reuses a Collector built for this config (and its compiled
-    rollout)."""
-    col = collector or Collector(config)
+    rollout); learner: the DAgger learner (config.beta < 1), see Collector."""
+    col = collector or Collector(config, learner=learner)
     if col.config != config.resolved():
         raise ValueError("collector was built for another configuration")
     writer = store.ShardWriter(out, col.config.to_json(), store.versions(), overwrite)

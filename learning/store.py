@@ -193,4 +193,23 @@ def load(out: str | Path, fields=None, allow_partial: bool = False) -> dict:
     return {f: np.concatenate([p[f] for p in parts]) for f in parts[0]}
 
 
-__all__ = ["ShardWriter", "load", "read_manifest", "sha256", "shard_name", "versions"]
+def load_aggregate(outs, fields=None) -> tuple[dict, list[int]]:
+    """Several datasets of one gait (e.g. an expert dataset and its DAgger rounds) as
+    one dict of arrays (K, T, ...), and the rollouts of each (train.split_groups)."""
+    outs = [Path(o) for o in outs]
+    if not outs:
+        raise ValueError("load_aggregate needs at least one dataset directory")
+    gaits = {str(o): read_manifest(o)["config"].get("gait") for o in outs}
+    if len(set(gaits.values())) > 1:
+        raise ValueError(f"the datasets hold different gaits ({gaits}); aggregate one gait")
+    parts = [load(o, fields) for o in outs]
+    steps = {str(o): p["phase"].shape[1] for o, p in zip(outs, parts) if "phase" in p}
+    if len(set(steps.values())) > 1:
+        raise ValueError(f"the datasets' rollouts differ in length ({steps} steps); "
+                         "collect them with the same --episode-s")
+    sizes = [len(next(iter(p.values()))) for p in parts]
+    return {f: np.concatenate([p[f] for p in parts]) for f in parts[0]}, sizes
+
+
+__all__ = ["ShardWriter", "load", "load_aggregate", "read_manifest", "sha256", "shard_name",
+           "versions"]

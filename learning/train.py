@@ -91,6 +91,19 @@ def split_rollouts(n_rollouts: int, test_fraction: float, seed: int):
     return np.sort(perm[n_test:]), np.sort(perm[:n_test])
 
 
+def split_groups(sizes, test_fraction: float, seed: int):
+    """split_rollouts of each group of consecutive rollouts (e.g. the datasets of an
+    aggregate, learning.dagger), concatenated: a group's split does not change when
+    another group is appended. One group: split_rollouts itself."""
+    tr, te, off = [], [], 0
+    for n in sizes:
+        a, b = split_rollouts(int(n), test_fraction, seed)
+        tr.append(a + off)
+        te.append(b + off)
+        off += int(n)
+    return np.concatenate(tr), np.concatenate(te)
+
+
 def inputs_targets(config: TrainConfig, arrays: dict):
     """Raw network inputs and targets of a schema dataset: x (K, T, d_in), y (K, T, d_out).
     policy: [state, phase] -> action; estimator: [meas history, phase] -> state;
@@ -119,13 +132,20 @@ class Data:
     mask: jax.Array
 
 
-def prepare(config: TrainConfig, arrays: dict, norms=None):
+def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_norms=True):
     """(Data, in_norm, out_norm, train_idx, test_idx). The normalizers are fit on the
-    training rollouts only, unless given (norms=(in_norm, out_norm), as on resume)."""
+    training rollouts only, unless given (norms=(in_norm, out_norm): on resume, checked
+    to be those of this data; with check_norms=False, as for a fine-tune, used as they
+    are). groups: rollouts per dataset of an aggregate (split_groups; default one)."""
     x, y = inputs_targets(config, arrays)
-    tr, te = split_rollouts(x.shape[0], config.test_fraction, config.split_seed)
+    groups = [x.shape[0]] if groups is None else [int(g) for g in groups]
+    if sum(groups) != x.shape[0]:
+        raise ValueError(f"groups {groups} do not add up to the {x.shape[0]} rollouts")
+    tr, te = split_groups(groups, config.test_fraction, config.split_seed)
     in_n, out_n = Normalizer.fit(x[tr]), Normalizer.fit(y[tr])
-    if norms is not None:  # resume: the saved ones, if this is the same data
+    if norms is not None and not check_norms:
+        in_n, out_n = norms
+    elif norms is not None:  # resume: the saved ones, if this is the same data
         for a, b in zip(norms, (in_n, out_n)):
             if a.dim != b.dim or not (np.allclose(a.mean, b.mean, rtol=1e-5, atol=1e-6)
                                       and np.allclose(a.std, b.std, rtol=1e-5, atol=1e-6)):
@@ -226,6 +246,7 @@ class _Run:
     seeds: tuple[int, ...]
     norms: tuple[Normalizer, Normalizer]
     step: int | None  # latest saved epoch, None if no checkpoint yet
+    init_from: str | None = None  # the run it was fine-tuned from (its normalizers kept)
 
 
 def _manager(out_dir) -> ocp.CheckpointManager:
@@ -249,7 +270,8 @@ def read_run(out_dir) -> _Run:
         meta = json.loads((d / "config.json").read_text())
         norms = json.loads((d / "normalizers.json").read_text())
         run = _Run(d, TrainConfig.from_json(meta["config"]), tuple(meta["seeds"]),
-                   (Normalizer.from_json(norms["in"]), Normalizer.from_json(norms["out"])), None)
+                   (Normalizer.from_json(norms["in"]), Normalizer.from_json(norms["out"])), None,
+                   meta.get("init_from"))
     except FileNotFoundError as e:
         raise FileNotFoundError(f"{d}: not a training run directory (missing {e.filename})")
     except (ValueError, KeyError, TypeError) as e:
@@ -309,31 +331,62 @@ def _shard(state, seeds_arr, data, devices=None):
             jax.device_put(data, replicated))
 
 
+def _check_init(config: TrainConfig, seeds, init: TrainResult) -> None:
+    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0)
+            for c in (init.config, config))
+    if a != b:
+        raise ValueError(f"init_from holds another network ({init.config}); a fine-tune "
+                         f"needs the same network, action space and sizes as {config}")
+    if len(init.seeds) not in (1, len(seeds)):
+        raise ValueError(f"init_from has {len(init.seeds)} seeds, cannot start {len(seeds)}")
+
+
 def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
                stop_after: int | None = None, log_every: int = 10, verbose: bool = True,
-               devices=None) -> TrainResult:
+               devices=None, groups=None, init_from=None) -> TrainResult:
     """Train one network per seed (default (config.seed,)) on the same split, vmapped.
 
     arrays: schema dataset dict. out_dir: checkpoints; an existing one with the same
     config and seeds is resumed. stop_after: run at most this many epochs in this call
     (to fit a time limit; run again to continue). devices: those the seed axis is
-    sharded over (default all; used when the seed count is a multiple of theirs)."""
+    sharded over (default all; used when the seed count is a multiple of theirs).
+    groups: rollouts per dataset when arrays is an aggregate (split_groups).
+    init_from: a run directory to fine-tune (learning.dagger): its weights, batch
+    statistics and normalizers are the start, with a fresh optimizer; config.epochs
+    counts the epochs of this run."""
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (config.seed,)))
     if not seeds or min(seeds) < 0:
         raise ValueError(f"train_many needs one or more seeds >= 0, got {seeds}")
     init, test_loss, epoch_fn = _compiled(_static(config))
     seeds_arr = jnp.asarray(seeds, jnp.uint32)
     run = _open_run(out_dir, config, seeds) if out_dir is not None else None
-    data, in_n, out_n, _, _ = prepare(config, arrays, run and run.norms)
+    base = load(init_from) if init_from is not None else None
+    if base is not None:
+        _check_init(config, seeds, base)
+    if run is not None and (run.init_from is None) != (init_from is None):
+        raise ValueError(f"{out_dir} holds a run {'not ' if run.init_from is None else ''}"
+                         f"fine-tuned from another one (init_from {run.init_from}); use "
+                         "another out_dir")
+    norms = run.norms if run is not None else (base and (base.in_norm, base.out_norm))
+    data, in_n, out_n, _, _ = prepare(config, arrays, norms, groups,
+                                      check_norms=init_from is None)
     state = init(seeds_arr)
+    if base is not None:
+        v = jax.tree.map(lambda a: jnp.broadcast_to(a[:1] if a.shape[0] != len(seeds)
+                                                    else a, (len(seeds),) + a.shape[1:]),
+                         base.variables)
+        opt = jax.vmap(optax.adam(config.lr).init)(v["params"])
+        state = TrainState(v["params"], v["batch_stats"], opt)
     start, curves = 0, {"epoch": [], "train_loss": [], "test_loss": [], "epoch_s": []}
     if run is not None:
         state, curves = _restore(run, state)
         start = run.step
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
-        _write_json(Path(out_dir) / "config.json", {"config": config.to_json(),
-                                                    "seeds": list(seeds)})
+        meta = {"config": config.to_json(), "seeds": list(seeds)}
+        if init_from is not None:
+            meta["init_from"] = str(init_from)
+        _write_json(Path(out_dir) / "config.json", meta)
         _write_json(Path(out_dir) / "normalizers.json", {"in": in_n.to_json(),
                                                          "out": out_n.to_json()})
         mngr = _manager(out_dir)

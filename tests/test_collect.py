@@ -103,3 +103,41 @@ def test_bad_configurations_raise(env):
         Collector(CollectConfig(batch=3), env)
     with pytest.raises(ValueError, match="must not exceed episode_s"):
         Collector(CollectConfig(episode_s=1.0, nominal_s=2.0), env).nominal()
+
+
+def test_dagger_applies_the_mixed_torque_and_records_the_experts(env):
+    from learning.controllers import make_controller
+
+    zero = make_controller(env, "trot", "zero")  # the learner's torque is 0
+    cfg = dataclasses.replace(CFG, beta=0.5, learner="zero")
+    dag = Collector(cfg, env, learner=zero)
+    arrays, dropped, _ = dag.run_batch(0)  # its nominal is the expert's alone (beta 1)
+    assert dropped == 0 and len(arrays["rollout_id"]) == 2
+    d = {k: v[0] for k, v in arrays.items()}
+    # the recorded action is the expert's (eq. 3), the applied torque half of it
+    g, lim = dag.expert.gait, env.torque_limit
+    qj, vj = d["q"][:, 7:], d["v"][:, 6:]
+    tau3 = np.clip(d["tau_ff"] + g.kp * (d["q_des"] - qj) + g.kd * (d["v_des"] - vj), -lim, lim)
+    np.testing.assert_allclose(tau3, d["tau"], atol=1e-5)
+    step = jax.jit(env.step)
+    s0 = env.reset(jax.random.PRNGKey(0), q=d["q"][0], v=d["v"][0])
+    half = np.asarray(step(s0, 0.5 * d["tau"][0]).data.qvel)
+    full = np.asarray(step(s0, d["tau"][0]).data.qvel)
+    np.testing.assert_allclose(half, d["v"][1], atol=1e-4)
+    assert np.abs(full - d["v"][1]).max() > 10 * np.abs(half - d["v"][1]).max()
+    man = cfg.to_json()
+    assert man["beta"] == 0.5 and "beta" not in CFG.to_json()  # Algorithm 1's as before
+
+
+def test_dagger_configuration_errors(env):
+    from learning.controllers import make_controller
+
+    with pytest.raises(ValueError, match="beta must be in"):
+        CollectConfig(beta=1.5).resolved()
+    with pytest.raises(ValueError, match="learner is needed"):
+        Collector(dataclasses.replace(CFG, beta=0.5), env)
+    with pytest.raises(ValueError, match="learner is needed"):
+        Collector(CFG, env, learner=make_controller(env, "trot", "zero"))
+    with pytest.raises(ValueError, match="another gait"):
+        Collector(dataclasses.replace(CFG, beta=0.5), env,
+                  learner=make_controller(env, "bound", "zero"))

@@ -191,3 +191,46 @@ def test_bad_inputs(data):
         T.train(replace(TINY, batch_size=2000), data, verbose=False)
     with pytest.raises(ValueError, match="seeds"):
         T.train_many(TINY, data, seeds=(), verbose=False)
+
+
+def test_split_groups_keeps_each_datasets_split(data):
+    one = T.split_groups([20], 0.1, 3)
+    for a, b in zip(one, T.split_rollouts(20, 0.1, 3)):
+        np.testing.assert_array_equal(a, b)
+    tr, te = T.split_groups([20, 10], 0.1, 3)  # a DAgger round appended
+    np.testing.assert_array_equal(te[te < 20], one[1])  # the first dataset's split stays
+    assert len(te[te >= 20]) == 1 and not set(tr) & set(te)
+    assert sorted([*tr, *te]) == list(range(30))
+    with pytest.raises(ValueError, match="add up"):
+        T.prepare(TINY, data, groups=[10, 5])
+
+
+def test_fine_tune_starts_from_the_run_it_names(data, tmp_path):
+    cfg = replace(TINY, epochs=3)
+    base = T.train(cfg, data, tmp_path / "base", verbose=False)
+    more = synthetic(k=10, seed=1)
+    agg = {f: np.concatenate([data[f], more[f]]) for f in data}
+    ft_cfg = replace(cfg, epochs=2, lr=1e-3)
+    ft = T.train_many(ft_cfg, agg, out_dir=tmp_path / "ft", groups=[20, 10],
+                      init_from=tmp_path / "base", verbose=False)
+    # it starts from the base: its normalizers, and its weights (the loss on the test split)
+    for a, b in zip((base.in_norm, base.out_norm), (ft.in_norm, ft.out_norm)):
+        np.testing.assert_array_equal(a.mean, b.mean)
+    d_ft, *_ = T.prepare(cfg, agg, (base.in_norm, base.out_norm), groups=[20, 10],
+                         check_norms=False)
+    assert d_ft.x_train.shape[0] == (18 + 9) * 50
+    tl = T._compiled(T._static(cfg))[1]
+    start = T.TrainState(base.variables["params"], base.variables["batch_stats"], None)
+    np.testing.assert_allclose(ft.curves["init_test_loss"], np.asarray(tl(start, d_ft)),
+                               rtol=1e-6)
+    assert ft.curves["test_loss"][-1] != ft.curves["init_test_loss"]  # it trained on
+    # resumable (its normalizers are the base's, not refit on the aggregate)
+    again = T.train_many(replace(ft_cfg, epochs=3), agg, out_dir=tmp_path / "ft",
+                         groups=[20, 10], init_from=tmp_path / "base", verbose=False)
+    assert again.curves["epoch"] == [1, 2, 3]
+    with pytest.raises(ValueError, match="fine-tuned"):
+        T.train_many(replace(ft_cfg, epochs=3), agg, out_dir=tmp_path / "ft", groups=[20, 10],
+                     verbose=False)
+    with pytest.raises(ValueError, match="another network"):
+        T.train_many(replace(ft_cfg, network="estimator"), agg, groups=[20, 10],
+                     init_from=tmp_path / "base", verbose=False)
