@@ -24,8 +24,10 @@ Round k = 1 ... R (each step's output lives in OUT/round{k}/ and is skipped when
 3. evaluate: the round's networks from the evaluation starts (learning.evaluate,
    seed 12345, not the data's), success over --episodes x --seconds; round 0 (the
    given networks) is evaluated first from the same starts.
-Rows go to experiments/results/dagger.json (or --results-dir): gait, round, input
-(state / estimator), action_space, n, success_rate, velocity_error, beta, samples
+4. --control: the same fine-tuning (from round k-1's control) on the expert data
+   alone, evaluated from the same starts: what the extra epochs give without DAgger.
+Rows go to experiments/results/dagger.json (or --results-dir): gait, run (OUT's name),
+round, input (state / estimator), action_space, n, success_rate, velocity_error, beta, samples
 (aggregate), kept_rollouts, dropped_rollouts of the round's collection, train_epochs.
 """
 
@@ -99,7 +101,7 @@ def _train(net_dir, init_dir, data_dirs, epochs: int, lr: float):
 def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts: int = 96,
         beta: float = 0.5, decay: float = 1.0, epochs: int = 20, lr: float = 5e-4,
         batch: int = 48, episodes: int = 100, seconds: float = 10.0,
-        results_dir=None, progress=print) -> list[dict]:
+        results_dir=None, control: bool = False, progress=print) -> list[dict]:
     """The DAgger loop of the module docstring; returns (and writes) the result rows."""
     from experiments.results_io import device_name
     from learning import cli, collect, store
@@ -114,18 +116,23 @@ def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts:
     ecfg = EvalConfig(gait=gait, episodes=episodes, seconds=seconds).resolved()
     points = cli.nominal_points(env, gait, out / "points.npz")
     pol, est = Path(policy), Path(estimator) if estimator else None
+    pname, ename = pol.name, est.name if est is not None else None
+    cpol, cest = pol, est  # the control: fine-tuned on the expert data only
     data_dirs = [Path(data)]
     rows, dev = [], device_name()
 
-    def add_rows(k, ev, info):
+    def add_rows(k, ev, info, control=False):
         for name in ("state", "estimator"):
             if name in ev:
                 r = ev[name]
-                rows.append(dict(gait=gait, round=k, input=name, action_space=ev["action_space"],
-                                 device=dev, n=r["n"], success_rate=r["success_rate"],
+                rows.append(dict(gait=gait, run=out.name, round=k, control=control, input=name,
+                                 action_space=ev["action_space"], device=dev, n=r["n"],
+                                 success_rate=r["success_rate"],
                                  velocity_error=r["velocity_error"], seconds=seconds, **info))
-                progress(f"[dagger] round {k} {name}: success {r['success_rate']:.1%} "
-                         f"of {r['n']}")
+                progress(f"[dagger] round {k}{' control' if control else ''} {name}: "
+                         f"success {r['success_rate']:.1%} of {r['n']}")
+        # after every round, so a stopped run keeps the rounds it finished
+        cli.merge_rows("dagger", rows, ("gait", "run", "round", "control", "input"), results_dir)
 
     n0 = store.read_manifest(data)["totals"]
     ev = _evaluate(env, gait, pol, est, ecfg, points, out / ROUND0 / "eval.json")
@@ -148,15 +155,23 @@ def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts:
         data_dirs.append(d / "data")
         progress(f"[dagger] round {k}: kept {man['kept_rollouts']}, dropped "
                  f"{man['dropped_rollouts']} ({time.perf_counter() - t0:.0f} s); train")
-        _train(d / pol.name, pol, data_dirs, epochs, lr)
+        _train(d / pname, pol, data_dirs, epochs, lr)
         if est is not None:
-            _train(d / est.name, est, data_dirs, epochs, lr)
-        pol, est = d / pol.name, (d / est.name if est is not None else None)
+            _train(d / ename, est, data_dirs, epochs, lr)
+        pol, est = d / pname, (d / ename if est is not None else None)
         ev = _evaluate(env, gait, pol, est, ecfg, points, d / "eval.json")
         total = sum(store.read_manifest(x)["totals"]["samples"] for x in data_dirs)
         add_rows(k, ev, dict(beta=b, samples=total, kept_rollouts=man["kept_rollouts"],
                              dropped_rollouts=man["dropped_rollouts"], train_epochs=epochs))
-    cli.merge_rows("dagger", rows, ("gait", "round", "input"), results_dir)
+        if control:  # the same fine-tuning on the expert data alone
+            _train(d / f"control_{pname}", cpol, [Path(data)], epochs, lr)
+            if cest is not None:
+                _train(d / f"control_{ename}", cest, [Path(data)], epochs, lr)
+            cpol = d / f"control_{pname}"
+            cest = d / f"control_{ename}" if cest is not None else None
+            ev = _evaluate(env, gait, cpol, cest, ecfg, points, d / "eval_control.json")
+            add_rows(k, ev, dict(beta=None, samples=n0["samples"], kept_rollouts=None,
+                                 dropped_rollouts=None, train_epochs=epochs), control=True)
     return rows
 
 
@@ -180,6 +195,9 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--results-dir", default=None)
+    p.add_argument("--control", action="store_true",
+                   help="also fine-tune the same epochs on the expert data alone and "
+                        "evaluate it (the ablation: is it DAgger or the extra epochs?)")
     a = p.parse_args(argv)
     from centroidal.gaits import GAITS
 
@@ -188,7 +206,7 @@ def main(argv=None) -> None:
     try:
         rows = run(a.gait, a.data, a.policy, a.out, a.estimator, a.rounds, a.rollouts,
                    a.beta, a.decay, a.epochs, a.lr, a.batch, a.episodes, a.seconds,
-                   a.results_dir)
+                   a.results_dir, a.control)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     for r in rows:
