@@ -8,6 +8,7 @@ fig3_test_loss.png  test L1 loss (normalized outputs) per epoch of the three pol
                     per gait
 fig4_push.png       push recovery: largest impulse survived per direction (polar), per
                     gait, PD policy with the estimator beside the expert
+dagger.png          success per DAgger round beside its control (learning.dagger)
 """
 
 from __future__ import annotations
@@ -125,11 +126,53 @@ def fig4_push(results: Path, gaits, out: Path) -> Path | None:
     return path
 
 
+def fig_dagger(results: Path, out: Path) -> Path | None:
+    """Closed-loop success per DAgger round (learning.dagger), solid, beside its control
+    (the same fine-tuning on the expert data alone), dashed; one curve per run / input."""
+    p = results / "dagger.json"
+    if not p.exists():
+        return None
+    rows = json.loads(p.read_text())["rows"]
+    if not rows:
+        return None
+    plt = _plt()
+    gaits = sorted({r["gait"] for r in rows})
+    fig, axes = plt.subplots(1, len(gaits), figsize=(5 * len(gaits), 3.6), squeeze=False)
+    for ax, g in zip(axes[0], gaits):
+        curves = sorted({(r["run"], r["input"]) for r in rows if r["gait"] == g})
+        for i, (run, inp) in enumerate(curves):
+            color = f"C{i}"
+            for control, style in ((False, "o-"), (True, "s--")):
+                rs = sorted((r for r in rows if r["gait"] == g and r["run"] == run
+                             and r["input"] == inp
+                             and (r["control"] == control or r["round"] == 0)),
+                            key=lambda r: r["round"])
+                if len(rs) < 2:
+                    continue
+                beta = next((r["beta"] for r in rs if r["round"] > 0), None)
+                lab = (f"{run}, {inp}: control (expert data only)" if control else
+                       f"{run}, {inp}: DAgger beta {beta}")
+                ax.plot([r["round"] for r in rs], [100 * r["success_rate"] for r in rs],
+                        style, color=color, label=lab, ms=4)
+        ax.set_xticks(range(1 + max(r["round"] for r in rows if r["gait"] == g)))
+        ax.set_xlabel("round (+ fine-tune epochs each)")
+        ax.set_ylabel("success [%]")
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{g}: PD policy, {rows[0]['seconds']:g} s episodes")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "dagger.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def make_all(work, gaits, results) -> list[Path]:
     work, results = Path(work), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     paths = [fig2_velocity(work, gaits, results), fig3_test_loss(work, gaits, results),
-             fig4_push(results, gaits, results)]
+             fig4_push(results, gaits, results), fig_dagger(results, results)]
     for p in paths:
         if p is not None:
             print("wrote", p)

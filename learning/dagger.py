@@ -132,7 +132,14 @@ def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts:
                 progress(f"[dagger] round {k}{' control' if control else ''} {name}: "
                          f"success {r['success_rate']:.1%} of {r['n']}")
         # after every round, so a stopped run keeps the rounds it finished
-        cli.merge_rows("dagger", rows, ("gait", "run", "round", "control", "input"), results_dir)
+        path = cli.merge_rows("dagger", rows, ("gait", "run", "round", "control", "input"),
+                              results_dir)
+        try:
+            from experiments.figures import fig_dagger
+
+            fig_dagger(path.parent, path.parent)
+        except Exception as e:  # noqa: BLE001  (a plot never stops the run)
+            progress(f"[dagger] no plot: {e!r}")
 
     n0 = store.read_manifest(data)["totals"]
     ev = _evaluate(env, gait, pol, est, ecfg, points, out / ROUND0 / "eval.json")
