@@ -1,9 +1,12 @@
 """Command line for training and closed-loop evaluation.
 
-    python -m learning.cli train --data DIR --network policy --action-space pd --out DIR
+    python -m learning.cli train --data DIR [DIR ...] --network policy --action-space pd
+        --out DIR [--init-from RUN]
     python -m learning.cli evaluate --gait trot --policy DIR [--estimator DIR]
         [--end-to-end DIR] --episodes 100 --seconds 10 [--push] [--timing] [--write]
 
+train on several --data directories trains on their aggregate (each split by rollout on
+its own); --init-from fine-tunes an earlier run (learning.dagger does both).
 evaluate runs, from the same perturbed starts: the expert (unless --no-expert), the
 policy on the ground-truth state (--policy: input "state"), estimator + policy
 (--policy and --estimator: "estimator"), the end-to-end network (--end-to-end:
