@@ -142,16 +142,15 @@ def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts:
             progress(f"[dagger] no plot: {e!r}")
 
     n0 = store.read_manifest(data)["totals"]
+    base_cfg = base_collect_config(data, gait, batch=batch)
     ev = _evaluate(env, gait, pol, est, ecfg, points, out / ROUND0 / "eval.json")
     add_rows(0, ev, dict(beta=1.0, samples=n0["samples"], kept_rollouts=n0["kept_rollouts"],
                          dropped_rollouts=n0["dropped_rollouts"], train_epochs=None))
     for k in range(1, rounds + 1):
         d = _round_dir(out, k)
         b = beta * decay ** (k - 1)
-        ccfg = base_collect_config(data, gait, beta=min(b, 1.0), batch=batch,
-                                   learner=str(pol if est is None else f"{pol} + {est}"),
-                                   seed=int(store.read_manifest(data)["config"]["seed"])
-                                   + 1000 * k)
+        ccfg = replace(base_cfg, beta=min(b, 1.0), seed=base_cfg.seed + 1000 * k,
+                       learner=str(pol if est is None else f"{pol} + {est}"))
         learner = _controllers(env, gait, pol, est)["state" if est is None else "estimator"]
         steps = int(round(ccfg.resolved().episode_s / env.dt))
         t0 = time.perf_counter()

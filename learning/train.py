@@ -360,13 +360,14 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     init, test_loss, epoch_fn = _compiled(_static(config))
     seeds_arr = jnp.asarray(seeds, jnp.uint32)
     run = _open_run(out_dir, config, seeds) if out_dir is not None else None
-    base = load(init_from) if init_from is not None else None
-    if base is not None:
-        _check_init(config, seeds, base)
     if run is not None and (run.init_from is None) != (init_from is None):
         raise ValueError(f"{out_dir} holds a run {'not ' if run.init_from is None else ''}"
                          f"fine-tuned from another one (init_from {run.init_from}); use "
                          "another out_dir")
+    # a fine-tune's start; on resume its checkpoint (and saved normalizers) take over
+    base = load(init_from) if init_from is not None and run is None else None
+    if base is not None:
+        _check_init(config, seeds, base)
     norms = run.norms if run is not None else (base and (base.in_norm, base.out_norm))
     data, in_n, out_n, _, _ = prepare(config, arrays, norms, groups,
                                       check_norms=init_from is None)
@@ -375,8 +376,8 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
         v = jax.tree.map(lambda a: jnp.broadcast_to(a[:1] if a.shape[0] != len(seeds)
                                                     else a, (len(seeds),) + a.shape[1:]),
                          base.variables)
-        opt = jax.vmap(optax.adam(config.lr).init)(v["params"])
-        state = TrainState(v["params"], v["batch_stats"], opt)
+        # init's fresh Adam state (zero moments, count 0) is that of any parameters
+        state = state.replace(params=v["params"], batch_stats=v["batch_stats"])
     start, curves = 0, {"epoch": [], "train_loss": [], "test_loss": [], "epoch_s": []}
     if run is not None:
         state, curves = _restore(run, state)
