@@ -254,10 +254,15 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     idx = jnp.clip(jnp.searchsorted(t_old[:-1], t_new[:-1] + 1e-6, side="right") - 1,
                    0, t_old.shape[0] - 2)
     f_old, P = previous.f[idx], previous.P[idx]
-    had = (jnp.abs(f_old).sum(-1, keepdims=True) > 0)
-    f = jnp.where(had, f_old, gravity_forces(problem.contact[:-1])) * problem.contact[:-1, :, None]
     # Past the old horizon, extend by the dynamics rather than holding the last state.
     beyond = t_new[1:] > t_old[-1] + 1e-6
+    # Keep an interval's old forces only where its contact set is unchanged; elsewhere
+    # (a foot landed or lifted, or past the old horizon) start from gravity shared by
+    # the stance feet, so the warm start's forces still carry the weight.
+    stance = problem.contact[:-1] > 0
+    same = jnp.all((jnp.abs(f_old).sum(-1) > 0) == stance, axis=-1) & ~beyond
+    f = jnp.where(same[:, None, None], f_old, gravity_forces(problem.contact[:-1]))
+    f = f * problem.contact[:-1, :, None]
 
     def extend(x_k, k_in):
         x_interp, f_k, n_k, p_k, dt_k, out = k_in

@@ -106,13 +106,16 @@ def test_objective_matches_slsqp_in_float64(name):
     assert viol_admm <= max(viol_ref, 1e-8), (viol_admm, viol_ref)
 
 
-@pytest.mark.parametrize("name,speed,ratio", [("jump", 0.3, 0.7), ("trot", 0.5, 1.2)])
+@pytest.mark.parametrize("name,speed,ratio", [("jump", 0.3, 0.55), ("trot", 0.5, 1.0)])
 def test_warm_start_on_steady_replans(name, speed, ratio):
     """Warm start against cold start on the same steady replans. The issue asks for
-    half the iterations on a steady trot; this is not reached: measured 0.67 on jump
-    and about 1.1 on trot, whose cold start (reference + gravity forces, with residual
-    balancing) already converges in about 14 iterations. Asserted at what is reached,
-    so that a regression shows."""
+    half the iterations on a steady trot; this is not reached: measured 0.45 on jump
+    and 0.89 on trot (13.8 against 15.5 iterations), whose cold start (reference +
+    gravity forces, with residual balancing) is already close and whose ADMM tail is
+    linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
+    ratio, measured). Asserted at what is reached, so that a regression shows (before
+    the warm start re-shared gravity where the contact set changed, a new tail
+    interval started at 1.5 m g: trot 1.0, jump 0.49)."""
     # the public jump timing (stance 0.4) these numbers were measured on; at the tuned
     # stance 0.6 warm and cold costs differ by 1.04% (measured), just over the bound
     gait, cfg = get_gait(name, **({"stance": 0.4} if name == "jump" else {})), \
