@@ -193,7 +193,9 @@ def main(argv=None) -> None:
     p.add_argument("--out", required=True, help="directory of the rounds (resumed)")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--rollouts", type=int, default=96, help="kept rollouts per round")
-    p.add_argument("--beta", type=float, default=0.5, help="expert's share of the torque")
+    p.add_argument("--beta", type=float, default=0.8,
+                   help="expert's share of the torque (on jump 0.5 made the policy worse, "
+                        "the mixture falling in 58%% of its rollouts; 0.8 helped)")
     p.add_argument("--decay", type=float, default=1.0, help="beta_k = beta * decay^(k-1)")
     p.add_argument("--epochs", type=int, default=20, help="fine-tune epochs per round")
     p.add_argument("--lr", type=float, default=5e-4)
