@@ -153,8 +153,9 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             out.append(f"| {key[0]} | {key[1]} / {key[2]} | " +
                        " | ".join(f"{r['max_impulse_ns']:.2f}" for r in rs) + " |")
         out.append("")
-    figs = [f for f in ("fig2_velocity.png", "fig3_test_loss.png", "fig4_push.png")
-            if (results / f).exists()]
+    out += dagger_section(_rows(results, "dagger"), gaits)
+    figs = [f for f in ("fig2_velocity.png", "fig3_test_loss.png", "fig4_push.png",
+                        "dagger.png") if (results / f).exists()]
     if figs:
         out += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     vids = []
@@ -181,6 +182,40 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     path = results / "REPORT.md"
     path.write_text("\n".join(out))
     return path
+
+
+def dagger_section(rows: list[dict], gaits) -> list[str]:
+    """Beyond the paper: success per DAgger round of the reproduction's own run (the
+    stage dagger, run name "dagger") beside its control, per gait and input."""
+    rows = [r for r in rows if r.get("run") == "dagger" and r["gait"] in gaits]
+    if not rows:
+        return []
+    out = ["## Beyond the paper: DAgger with the NMPC as teacher", "",
+           "The PD policy + estimator fine-tuned on the expert's labels at the states a "
+           "mixture of its torque and the expert's visits (`learning.dagger`), beside a "
+           "control fine-tuned the same epochs on the expert data alone; success from the "
+           "evaluation's starts.", "",
+           "| gait | input | round | DAgger | control | mixed rollouts kept / fell |",
+           "|---|---|---|---|---|---|"]
+    by = {(r["gait"], r["input"], r["round"], bool(r["control"])): r for r in rows}
+    for g, inp, k in sorted({(r["gait"], r["input"], r["round"]) for r in rows}):
+        d, c = by.get((g, inp, k, False)), by.get((g, inp, k, True))
+        kept = ("-" if d is None or d.get("dropped_rollouts") is None or k == 0
+                else f"{d['kept_rollouts']} / {d['dropped_rollouts']}")
+        out.append(f"| {g} | {inp} | {k} | "
+                   f"{'-' if d is None else format(d['success_rate'], '.0%')} | "
+                   f"{'-' if c is None else format(c['success_rate'], '.0%')} | {kept} |")
+    for g in sorted({r["gait"] for r in rows}):
+        est = [r for r in rows if r["gait"] == g and r["input"] == "estimator"]
+        last = max((r["round"] for r in est), default=0)
+        d = by.get((g, "estimator", last, False))
+        c = by.get((g, "estimator", last, True))
+        if d is not None and c is not None and last > 0:
+            ahead = d["success_rate"] > c["success_rate"]
+            out += ["", f"{g}, round {last}, PD + estimator: DAgger {d['success_rate']:.0%} "
+                        f"against the control's {c['success_rate']:.0%} "
+                        f"({'DAgger ahead' if ahead else 'no gain from DAgger'})."]
+    return out + [""]
 
 
 def main() -> None:

@@ -13,6 +13,10 @@ Stages, per gait, in order (each resumable; a finished stage is kept and skipped
             the same perturbed starts; velocity tracking traces for Fig. 2
   push      push recovery (Fig. 4) of the PD policy with the estimator and of the expert
   timing    compute time per action of each controller and per NMPC replan (CPU)
+  dagger    beyond the paper: DAgger rounds with the NMPC as teacher (learning.dagger)
+            for the deployed PD policy + estimator, beside a control fine-tuned the
+            same epochs on the expert data alone -> WORK/GAIT/dagger, RESULTS/dagger.json
+            (by default at paper scale; with --quick only when named in --stages)
 and then, over all gaits: figures (Fig. 2, 3, 4 as PNG) and the report (REPORT.md).
 A stage's marker WORK/GAIT/STAGE.json holds its rows and wall time; results go to
 RESULTS/{eval_success, push_recovery, timing, train_time, pipeline_stages}.json by the
@@ -34,7 +38,7 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 ROOT = Path(__file__).resolve().parent
-STAGES = ("collect", "train", "evaluate", "push", "timing")
+STAGES = ("collect", "train", "evaluate", "push", "timing", "dagger")
 # (run name, network, action space): the paper's five networks for one gait
 NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy", "structured"),
             ("policy_pd", "policy", "pd"), ("estimator", "estimator", "pd"),
@@ -58,6 +62,13 @@ class Scale:
     push_after: float
     timing_calls: int
     unroll: int = 1  # training scan unroll (speed only)
+    # DAgger (stage dagger): rounds, kept mixed rollouts per round, fine-tune epochs per
+    # round, rollouts per collection call, expert's share of the torque
+    dagger_rounds: int = 3
+    dagger_rollouts: int = 96
+    dagger_epochs: int = 20
+    dagger_batch: int = 48
+    dagger_beta: float = 0.8
 
 
 # collect_batch 104 (divisible by 1, 2, 4, 8 devices): one batch of 3 s rollouts is
@@ -69,7 +80,8 @@ PAPER = Scale(samples={"trot": 264_450, "jump": 266_350, "bound": 220_500}, coll
               unroll=8)
 QUICK = Scale(samples={"trot": 9_000, "jump": 9_000, "bound": 9_000}, collect_batch=4,
               episode_s=1.5, epochs=4, batch_size=64, eval_episodes=4, eval_seconds=1.5,
-              push_episodes=1, push_iters=3, push_time=0.5, push_after=0.5, timing_calls=200)
+              push_episodes=1, push_iters=3, push_time=0.5, push_after=0.5, timing_calls=200,
+              dagger_rounds=1, dagger_rollouts=4, dagger_epochs=2, dagger_batch=4)
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -77,8 +89,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="2-core CPU sizes (make demo)")
     p.add_argument("--gaits", nargs="+", default=None,
                    help="default: trot jump bound (paper), trot (--quick)")
-    p.add_argument("--stages", nargs="+", default=list(STAGES) + ["figures", "report"],
-                   choices=list(STAGES) + ["figures", "report"])
+    p.add_argument("--stages", nargs="+", default=None,
+                   choices=list(STAGES) + ["figures", "report"],
+                   help="default: all (--quick: all but dagger)")
     p.add_argument("--work", type=Path, default=None,
                    help="datasets, checkpoints, stage markers (default runs/paper or "
                         "runs/quick)")
@@ -91,7 +104,11 @@ def parse(argv=None) -> argparse.Namespace:
                    help="train this many networks side by side in processes (a GPU: 5)")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.stages is None:
+        a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
+                                                                                "report"]
+    return a
 
 
 class Run:
@@ -200,6 +217,30 @@ def stage_train(run: Run, gait: str) -> dict:
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
                 wall_this_call=time.perf_counter() - t_stage)
+
+
+def stage_dagger(run: Run, gait: str) -> dict:
+    """DAgger rounds for the PD policy + estimator (learning.dagger), from the evaluation
+    stage's starts, with the control; its rows go to RESULTS/dagger.json as it runs."""
+    import numpy as np
+
+    from learning import dagger
+    from mjx_solo.env import SoloEnv
+
+    s, g = run.scale, run.gait_dir(gait)
+    out = g / "dagger"
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "points.npz").exists():  # the evaluation stage's starts, so that
+        pts = _points(run, SoloEnv(), gait)  # round 0 is its PD + estimator row
+        np.savez(out / "points.npz", gait=np.array(gait), **pts)
+    t0 = time.perf_counter()
+    rows = dagger.run(gait, g / "data", g / "nets" / "policy_pd", out,
+                      estimator=g / "nets" / "estimator", rounds=s.dagger_rounds,
+                      rollouts=s.dagger_rollouts, beta=s.dagger_beta,
+                      epochs=s.dagger_epochs, batch=s.dagger_batch,
+                      episodes=s.eval_episodes, seconds=s.eval_seconds,
+                      results_dir=run.results, control=True, progress=log)
+    return dict(seconds=time.perf_counter() - t0, rows=rows)
 
 
 def _die_with_parent() -> None:
@@ -499,7 +540,7 @@ def stage_timing(run: Run, gait: str) -> dict:
 
 
 STAGE_FNS = dict(collect=stage_collect, train=stage_train, evaluate=stage_evaluate,
-                 push=stage_push, timing=stage_timing)
+                 push=stage_push, timing=stage_timing, dagger=stage_dagger)
 
 
 # ---------------------------------------------------------------------- results

@@ -3,7 +3,7 @@ expert rollouts only, Algorithm 1).
 
     python -m learning.dagger --gait jump --data datasets/jump \\
         --policy runs/cpu/jump/policy_pd [--estimator runs/cpu/jump/estimator] \\
-        --out runs/dagger/jump --rounds 2 --rollouts 96 --beta 0.5 --epochs 20
+        --out runs/dagger/jump --rounds 2 --rollouts 96 --beta 0.8 --epochs 20
 
 A policy trained on expert rollouts sees, in closed loop, states that its own small
 errors lead to and that the data does not hold; its errors there compound. DAgger
@@ -99,7 +99,7 @@ def _train(net_dir, init_dir, data_dirs, epochs: int, lr: float):
 
 
 def run(gait: str, data, policy, out, estimator=None, rounds: int = 2, rollouts: int = 96,
-        beta: float = 0.5, decay: float = 1.0, epochs: int = 20, lr: float = 5e-4,
+        beta: float = 0.8, decay: float = 1.0, epochs: int = 20, lr: float = 5e-4,
         batch: int = 48, episodes: int = 100, seconds: float = 10.0,
         results_dir=None, control: bool = False, progress=print) -> list[dict]:
     """The DAgger loop of the module docstring; returns (and writes) the result rows."""

@@ -1,0 +1,30 @@
+"""experiments.reproduce's stage selection and the report's DAgger section (no runs)."""
+
+from experiments import report, reproduce
+
+
+def test_default_stages_leave_dagger_to_paper_scale():
+    quick = reproduce.parse(["--quick"]).stages
+    paper = reproduce.parse([]).stages
+    assert "dagger" not in quick and quick[-2:] == ["figures", "report"]
+    assert paper == list(reproduce.STAGES) + ["figures", "report"] and "dagger" in paper
+    assert reproduce.parse(["--quick", "--stages", "dagger"]).stages == ["dagger"]
+    assert set(reproduce.STAGE_FNS) == set(reproduce.STAGES)
+
+
+def _row(k, control, rate, run="dagger", inp="estimator", **kw):
+    return dict(gait="jump", run=run, round=k, control=control, input=inp,
+                action_space="pd", n=100, success_rate=rate, kept_rollouts=kw.get("kept"),
+                dropped_rollouts=kw.get("dropped"))
+
+
+def test_report_dagger_section_reads_the_reproductions_run_only():
+    rows = [_row(0, False, 0.21), _row(1, False, 0.38, kept=124, dropped=20),
+            _row(1, True, 0.07), _row(1, False, 0.99, run="jump_state_b08")]
+    lines = report.dagger_section(rows, ["jump"])
+    table = [ln for ln in lines if ln.startswith("| jump")]
+    assert table == ["| jump | estimator | 0 | 21% | - | - |",
+                     "| jump | estimator | 1 | 38% | 7% | 124 / 20 |"]
+    assert any("DAgger 38% against the control's 7% (DAgger ahead)" in ln for ln in lines)
+    assert report.dagger_section(rows[-1:], ["jump"]) == []  # another run's rows only
+    assert report.dagger_section(rows, ["trot"]) == []
