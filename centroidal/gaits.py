@@ -92,7 +92,7 @@ GAITS: dict[str, Gait] = {
     for g in [
         Gait("trot", 0.5, 0.6, (0.0, 0.5, 0.5, 0.0), 0.05, 0.20, 1.0, 3.0, 0.15,
              notes="kd 0.05 -> 0.15: swing legs tracked their plan too loosely in MJX"),
-        Gait("jump", 0.5, 0.6, (0.3, 0.3, 0.3, 0.3), 0.05, 0.25, 2.0, 2.5, 0.08,
+        Gait("jump", 0.5, 0.6, (0.3, 0.3, 0.3, 0.3), 0.05, 0.25, 2.0, 2.5, 0.25,
              stand_first=0.3,
              notes="stand_first 0.3 s: first lift-off at 0.55 s (0.65 s with stance 0.6). "
                    "stance 0.4 -> 0.6: on the 0.05 s knot grid the public 0.4 gives a "
@@ -102,7 +102,13 @@ GAITS: dict[str, Gait] = {
                    "(the eq. 3 joint PD cancels part of the push-off, see wholebody.py), "
                    "touched down at base height 0.16 m with 1.7 m/s and fell at 0.85 s. "
                    "With 0.6 (0.15 s flight, about 0.74 m/s needed) it jumps periodically "
-                   "(feet 5-6 cm up, base 0.19-0.29 m) and survived 3 s in place."),
+                   "(feet 5-6 cm up, base 0.19-0.29 m) and survived 3 s in place. "
+                   "kd 0.08 -> 0.25 (2026-12-15): with 0.08, 5 of 64 perturbed starts "
+                   "fell, 4 of them rolling or pitching past 30 deg within 0.1 s of an "
+                   "uneven push-off (one leg saturated at 2.7 N m while the others had "
+                   "left the ground); on those 64 starts 0.15 left 2 falls of the first "
+                   "16 tried, twice the orientation gain 3, half of it 5, 0.25 one "
+                   "(and 2 of all 64)."),
         Gait("bound", 0.3, 0.5, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 1.5, 3.0, 0.05,
              stand_first=0.3),
         Gait("air_bound", 0.3, 0.4, (0.0, 0.0, 0.5, 0.5), 0.07, 0.25, 2.0, 3.0, 0.05,

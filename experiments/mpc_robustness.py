@@ -34,7 +34,9 @@ def parse() -> argparse.Namespace:
                         "default: CollectConfig's")
     p.add_argument("--no-write", action="store_true")
     p.add_argument("--drop-other-devices", action="store_true",
-                   help="do not keep other devices' rows (they predate a change of the expert)")
+                   help="keep no earlier rows (they predate a change of the expert); by "
+                        "default rows of other devices, and this device's of other "
+                        "(gait, n), stay")
     return p.parse_args()
 
 
@@ -45,6 +47,7 @@ def main() -> None:
     import numpy as np
 
     from experiments.results_io import RESULTS, device_name, write_results
+    from learning.cli import merge_rows
     from learning.collect import CollectConfig, Collector
 
     dev = device_name()
@@ -86,9 +89,14 @@ def main() -> None:
                   f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
     if args.no_write:
         return
-    print("wrote", write_results("mpc_robustness", rows,
-                                    merge_other_devices=not args.drop_other_devices))
-    plot(rows, curves, RESULTS / "mpc_robustness.png")
+    if args.drop_other_devices:
+        path = write_results("mpc_robustness", rows, merge_other_devices=False)
+    else:  # this device's rows of other gaits or batch sizes stay (a jump-only rerun
+        path = merge_rows("mpc_robustness", rows, ("gait", "n"))  # keeps trot's)
+    print("wrote", path)
+    import json
+
+    plot(json.loads(path.read_text())["rows"], curves, RESULTS / "mpc_robustness.png")
 
 
 def plot(rows, curves, path) -> None:
@@ -100,10 +108,16 @@ def plot(rows, curves, path) -> None:
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     styles = ("-", "--", "-.", ":", (0, (1, 3)), (0, (5, 5)))
-    for j, gait in enumerate(sorted({r["gait"] for r in rows if "factor" in r})):
-        rs = [r for r in rows if r["gait"] == gait and "factor" in r]
-        a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o-",
-               color=f"C{j}", label=gait)
+    rows = [r for r in rows if "factor" in r]
+    runs = sorted({(r.get("device", "?"), r["n"]) for r in rows})
+    for j, gait in enumerate(sorted({r["gait"] for r in rows})):
+        for i, (dev, n) in enumerate(runs):  # one line per gait, device and batch
+            rs = sorted((r for r in rows if r["gait"] == gait and r.get("device", "?") == dev
+                         and r["n"] == n), key=lambda r: r["factor"])
+            if rs:
+                a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o",
+                       ls=styles[i % len(styles)], color=f"C{j}",
+                       label=f"{gait} ({dev}, n {n})" if len(runs) > 1 else gait)
         fs = sorted(f for g, f in curves if g == gait)
         for i, f in enumerate(fs):
             c = curves[(gait, f)]

@@ -56,20 +56,31 @@ def shard_name(index: int) -> str:
 
 
 class ShardWriter:
-    """Open (or resume) a dataset directory for a given configuration (JSON-able)."""
+    """Open (or resume) a dataset directory for a given configuration (JSON-able).
+    expert: the resolved parameters of the expert (Expert.parameters()), recorded in the
+    manifest; resuming with other ones is refused (a manifest written before they were
+    recorded has none and is resumed on its configuration alone)."""
 
-    def __init__(self, out: str | Path, config: dict, versions: dict, overwrite=False):
+    def __init__(self, out: str | Path, config: dict, versions: dict, overwrite=False,
+                 expert: dict | None = None):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / MANIFEST
         fresh = dict(format=FORMAT, version=VERSION, config=config, versions=versions,
                      shards=[], complete=False)
+        if expert is not None:
+            fresh["expert"] = expert
         if path.exists() and not overwrite:
             man = read_manifest(self.out)
             if man["config"] != config:
                 raise ValueError(
                     f"{self.out} holds a dataset collected with another configuration "
                     f"({_diff(man['config'], config)}); use another output directory or "
+                    f"--overwrite")
+            if expert is not None and "expert" in man and man["expert"] != expert:
+                raise ValueError(
+                    f"{self.out} was collected by an expert with other parameters "
+                    f"({_diff(man['expert'], expert)}); use another output directory or "
                     f"--overwrite")
             for sh in man["shards"]:  # a shard named by the manifest must be intact
                 _verify_shard(self.out, sh)
@@ -137,7 +148,18 @@ def versions() -> dict:
     return out
 
 
+def _flat(d, prefix=""):
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def _diff(a: dict, b: dict) -> str:
+    """The first differing fields of two (nested) dicts, named by dotted paths."""
+    a, b = _flat(a), _flat(b)
     keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     return ", ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} now" for k in keys[:4])
 

@@ -39,6 +39,8 @@ def test_recorded_actions_reproduce_the_torque_through_eq_3_and_4(col, full):
     np.testing.assert_allclose(tau4, d["tau"], atol=2e-5 * np.abs(d["tau"]).max())
     # eq. 3 with the structured action and the gait's gains (clipped as applied)
     g, lim = col.expert.gait, col.env.torque_limit
+    ex = store.read_manifest(full[0])["expert"]  # the expert's gains, as recorded
+    assert (ex["gait"]["kp"], ex["gait"]["kd"]) == (g.kp, g.kd) and "ilqr" in ex
     tau3 = np.clip(d["tau_ff"] + g.kp * (d["q_des"] - qj) + g.kd * (d["v_des"] - vj), -lim, lim)
     np.testing.assert_allclose(tau3, d["tau"], atol=1e-5)
     # phase and state come from the same step, and steps are 1 ms apart

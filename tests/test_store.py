@@ -45,6 +45,19 @@ def test_another_configuration_is_refused(tmp_path):
     assert w.done == set() and not list(tmp_path.glob("shard_*"))
 
 
+def test_another_expert_is_refused_and_legacy_manifests_resume(tmp_path):
+    expert = {"gait": {"name": "jump", "kp": 2.5, "kd": 0.25}, "delay_ms": 0}
+    store.ShardWriter(tmp_path / "a", CONFIG, {}, expert=expert).write(0, fake(1), 0)
+    assert store.read_manifest(tmp_path / "a")["expert"] == expert
+    assert store.ShardWriter(tmp_path / "a", CONFIG, {}, expert=expert).done == {0}
+    other = {**expert, "gait": {**expert["gait"], "kd": 0.08}}
+    with pytest.raises(ValueError, match=r"other parameters \(gait.kd: 0.25 there, 0.08 now"):
+        store.ShardWriter(tmp_path / "a", CONFIG, {}, expert=other)
+    # a manifest from before the expert's parameters were recorded resumes as it did
+    store.ShardWriter(tmp_path / "b", CONFIG, {}).write(0, fake(1), 0)
+    assert store.ShardWriter(tmp_path / "b", CONFIG, {}, expert=expert).done == {0}
+
+
 def test_corrupt_partial_and_missing_files_give_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a dataset directory"):
         store.load(tmp_path)
