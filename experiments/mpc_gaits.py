@@ -12,7 +12,9 @@ Rows {gait, velocity, n, success_rate, velocity_error, height_error, ...} go to
 experiments/results/mpc_gaits.json (velocity error: mean forward velocity over the
 last half minus the command, of the survivors; height error: mean base height
 minus the gait's nominal base height, nominal CoM height + 0.024 m CoM offset), and
-a figure of velocity, base height and planned vertical forces per gait beside it.
+a figure of velocity, base height and planned vertical forces per gait beside it
+(mpc_gaits.png for the default runs, mpc_gaits_more.png for other gaits). Rows of this
+device for other (gait, velocity) stay in the file.
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ def main() -> None:
 
     from centroidal import mpc as MPC
     from centroidal.ocp import robot_inertia
-    from experiments.results_io import device_name, write_results
+    from experiments.results_io import device_name
+    from learning.cli import merge_rows
     from mjx_solo.env import SoloEnv
 
     env, dev = SoloEnv(), device_name()
@@ -99,9 +102,13 @@ def main() -> None:
               f" {fmt(row['height_error']):>6} {fmt(row['first_failure_s']):>12} {wall:>7.1f}",
               flush=True)
     if not args.no_write:
-        path = write_results("mpc_gaits", rows, merge_other_devices=False)
+        # this device's rows of other (gait, velocity) stay, so that a run of some
+        # gaits does not drop the others
+        path = merge_rows("mpc_gaits", rows, ("gait", "velocity"))
         print("wrote", path)
-        plot(curves, path.with_suffix(".png"))
+        # the issue's gaits in one figure, the others (walk, pace, ...) in a second
+        plot(curves, path.with_name("mpc_gaits.png" if set(args.runs) <= set(DEFAULT_RUNS)
+                                    else "mpc_gaits_more.png"))
 
 
 def video(env, q, path) -> None:
