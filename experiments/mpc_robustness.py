@@ -124,10 +124,11 @@ def plot(rows, curves, path) -> None:
             b.plot(0.05 * np.arange(1, len(c) + 1), c, color=f"C{j}",
                    ls=styles[i % len(styles)], label=f"{gait} x{f:g}")
     factors = sorted({r["factor"] for r in rows if "factor" in r})
+    a.set_xscale("log")  # before the ticks: setting the scale brings the minor ones back
     a.set_xticks(factors, [f"{f:g}" for f in factors])
     a.minorticks_off()
     a.axhline(0.95, color="k", ls=":", lw=1)
-    a.set(xscale="log", xlabel="perturbation factor (x data-collection scale)",
+    a.set(xlabel="perturbation factor (x data-collection scale)",
           ylabel="survival rate", ylim=(0, 1.02), title="survival vs perturbation scale")
     b.set(xlabel="time since the perturbed start [s]", ylabel="surviving fraction",
           ylim=(0, 1.02), title="survival over time")
