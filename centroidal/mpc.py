@@ -105,22 +105,14 @@ class Expert:
 
     def parameters(self) -> dict:
         """Every resolved parameter of this expert (gait with its PD gains, centroidal
-        weights and ADMM settings, kinematic weights, iLQR settings, solve delay) as
-        JSON-ready values: what a dataset's manifest records of the expert that made it."""
+        weights and ADMM settings, kinematic weights, iLQR settings, solve delay), as
+        nested dicts: what a dataset's manifest records of the expert that made it."""
         import dataclasses
 
-        def plain(x):
-            if isinstance(x, dict):
-                return {k: plain(v) for k, v in x.items()}
-            if isinstance(x, (list, tuple)):
-                return [plain(v) for v in x]
-            return x.item() if hasattr(x, "item") else x
-
         gait = {k: v for k, v in dataclasses.asdict(self.gait).items() if k != "notes"}
-        return plain(dict(gait=gait, centroidal=dataclasses.asdict(self.ccfg),
-                          kinematic=dataclasses.asdict(self.weights),
-                          ilqr=dataclasses.asdict(self.config.ilqr),
-                          delay_ms=self.config.delay_ms))
+        return dict(gait=gait, centroidal=dataclasses.asdict(self.ccfg),
+                    kinematic=dataclasses.asdict(self.weights),
+                    ilqr=dataclasses.asdict(self.config.ilqr), delay_ms=self.config.delay_ms)
 
     # ------------------------------------------------------------------ replan
     def _problem(self, t, q, v, command):

@@ -43,6 +43,7 @@ def parse() -> argparse.Namespace:
 def main() -> None:
     args = parse()
     import dataclasses
+    import json
 
     import numpy as np
 
@@ -94,8 +95,6 @@ def main() -> None:
     else:  # this device's rows of other gaits or batch sizes stay (a jump-only rerun
         path = merge_rows("mpc_robustness", rows, ("gait", "n"))  # keeps trot's)
     print("wrote", path)
-    import json
-
     plot(json.loads(path.read_text())["rows"], curves, RESULTS / "mpc_robustness.png")
 
 
@@ -123,7 +122,7 @@ def plot(rows, curves, path) -> None:
             c = curves[(gait, f)]
             b.plot(0.05 * np.arange(1, len(c) + 1), c, color=f"C{j}",
                    ls=styles[i % len(styles)], label=f"{gait} x{f:g}")
-    factors = sorted({r["factor"] for r in rows if "factor" in r})
+    factors = sorted({r["factor"] for r in rows})
     a.set_xscale("log")  # before the ticks: setting the scale brings the minor ones back
     a.set_xticks(factors, [f"{f:g}" for f in factors])
     a.minorticks_off()

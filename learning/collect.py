@@ -229,7 +229,7 @@ def collect(config: CollectConfig, out, samples: int, overwrite=False, progress=
     if col.config != config.resolved():
         raise ValueError("collector was built for another configuration")
     writer = store.ShardWriter(out, col.config.to_json(), store.versions(), overwrite,
-                               expert=col.expert.parameters())
+                               expert=json_ready(col.expert.parameters()))
     steps = col.n_replans * col.expert.steps_per_replan  # samples per rollout
     per_batch_max = col.config.batch * steps
     bar = _progress(progress, samples)
