@@ -137,7 +137,7 @@ def fig_dagger(results: Path, out: Path) -> Path | None:
         return None
     plt = _plt()
     gaits = sorted({r["gait"] for r in rows})
-    fig, axes = plt.subplots(1, len(gaits), figsize=(5 * len(gaits), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(gaits), figsize=(8.5 * len(gaits), 3.6), squeeze=False)
     for ax, g in zip(axes[0], gaits):
         curves = sorted({(r["run"], r["input"]) for r in rows if r["gait"] == g})
         for i, (run, inp) in enumerate(curves):
@@ -157,13 +157,14 @@ def fig_dagger(results: Path, out: Path) -> Path | None:
         ax.set_xticks(range(1 + max(r["round"] for r in rows if r["gait"] == g)))
         ax.set_xlabel("round (+ fine-tune epochs each)")
         ax.set_ylabel("success [%]")
-        ax.set_ylim(0, 100)
+        ax.set_ylim(-3, 103)  # curves at 0% and 100% stay visible
         ax.set_title(f"{g}: PD policy, {rows[0]['seconds']:g} s episodes")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        # beside the axes: inside them the legend hid the curves near 100%
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     path = out / "dagger.png"
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
