@@ -280,6 +280,7 @@ def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
     """ADMM solution of one problem (vmap for a batch). init: a warm start
     (warm_start(problem, previous)) or None for the cold start."""
     s = cold_start(problem) if init is None else init
+    s = pytree.batched_like(s, problem.x0)  # one batching pass of the loop under vmap
     lo, hi = box_bounds(problem, cfg)
 
     def cond(s):

@@ -14,7 +14,8 @@ Backward pass with Levenberg-Marquardt regularisation mu on Q_uu; forward pass a
 several step sizes alpha at once (vmapped, one of them is taken: the lowest cost);
 a step is accepted only if it lowers the cost, otherwise mu grows tenfold. Fixed
 maximum iterations under lax.while_loop with a convergence flag (relative cost
-decrease below tol), so a vmapped batch keeps each problem's own count.
+decrease below tol, or a best step that changes the cost by less than tol), so a
+vmapped batch keeps each problem's own count.
 """
 
 from __future__ import annotations
@@ -181,6 +182,7 @@ def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolutio
     s = ILQRSolution(x=x, u=u_init, K=jnp.zeros((T, nu, ndx), u_init.dtype), cost=cost,
                      costs=costs, iters=jnp.array(0), mu=jnp.asarray(cfg.mu_init, u_init.dtype),
                      converged=jnp.array(False))
+    s = pytree.batched_like(s, (x0, u_init))  # one batching pass of the loop under vmap
 
     def body(s: ILQRSolution) -> ILQRSolution:
         lin = _linearise(prob, params, s.x, s.u)
@@ -195,7 +197,11 @@ def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolutio
         cost = jnp.where(accept, c_new, s.cost)
         rel = (s.cost - cost) / jnp.maximum(jnp.abs(s.cost), 1e-12)
         mu = jnp.clip(jnp.where(accept, s.mu / 10.0, s.mu * 10.0), cfg.mu_min, cfg.mu_max)
-        converged = (accept & (rel < cfg.tol)) | (~accept & (s.mu >= cfg.mu_max))
+        # A rejected best step that changes the cost by less than tol (relative) is a
+        # minimum to that tolerance: at float32 resolution the step can leave the cost
+        # exactly equal, and raising mu would only repeat it until max_iters.
+        stalled = ~accept & (c_new - s.cost <= cfg.tol * jnp.abs(s.cost))
+        converged = (accept & (rel < cfg.tol)) | stalled | (~accept & (s.mu >= cfg.mu_max))
         return s.replace(x=x_new, u=u_new, K=K, cost=cost, iters=s.iters + 1, mu=mu,
                          costs=s.costs.at[s.iters + 1].set(cost), converged=converged)
 

@@ -23,16 +23,27 @@ import mujoco
 import numpy as np
 
 from mjx_solo import model as M
-from mjx_solo.env import quat_to_mat
 
 
 def quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    """Hamilton product of (4,) wxyz quaternions, in vector form (w1 w2 - v1.v2,
+    w1 v2 + w2 v1 + v1 x v2): a few array operations rather than 28 scalar ones, which
+    keeps the traced graphs of the solvers' derivatives small. Elementwise products and
+    sums only (no dot): the same round-off whatever the batch shape."""
+    w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
+    return jnp.concatenate([(w1 * w2 - jnp.sum(v1 * v2))[None],
+                            w1 * v2 + w2 * v1 + jnp.cross(v1, v2)])
+
+
+def quat_to_mat(q):
+    """(4,) wxyz unit quaternion -> (3, 3) rotation matrix, in vector form:
+    R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]x (elementwise products and sums only).
+    The environment keeps its own scalar form (mjx_solo.env.quat_to_mat): its float32
+    MJX-against-C check is sensitive to how XLA fuses the step's program."""
+    w, v = q[0], q[1:]
+    eye = jnp.eye(3, dtype=q.dtype)
+    vx = jnp.cross(v, eye).T  # [v]x: its column i is v x e_i
+    return (w * w - jnp.sum(v * v)) * eye + 2.0 * v[:, None] * v[None, :] + 2.0 * w * vx
 
 
 def quat_conj(q):
@@ -72,64 +83,117 @@ def difference(q0, q1):
                             q1[7:] - q0[7:]])
 
 
-def _axis_rotation(axis, angle):
-    """Rotation matrix about a unit axis (3,) (numpy constant) by angle ()."""
-    a = np.asarray(axis, dtype=np.float64)
-    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + jnp.sin(angle) * skew + (1 - jnp.cos(angle)) * (skew @ skew)
+def _mv(R, p):
+    """R (..., 3, 3) @ p (..., 3) as an elementwise product and sum (no dot: the same
+    round-off whatever the batch shape, so sharded and unsharded programs agree)."""
+    return (R * p[..., None, :]).sum(-1)
+
+
+def _mm(A, B):
+    """A (..., 3, 3) @ B (..., 3, 3), elementwise like _mv."""
+    return (A[..., :, :, None] * B[..., None, :, :]).sum(-2)
+
+
+def _vee(W):
+    """(..., 3) vector of (..., 3, 3) skew-symmetric matrices."""
+    return jnp.stack([W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]], -1)
+
+
+def _skew(a):
+    a = np.asarray(a, dtype=np.float64)
+    return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
 
 
 class TreeFK:
     """Forward kinematics of a MuJoCo kinematic tree of free and hinge joints, written
-    out body by body (a static Python loop over the model's constants): a far smaller
-    graph than mjx.kinematics, so its derivatives compile in seconds on a CPU."""
+    out one tree depth at a time: all bodies of a depth (Solo12's four legs) are posed
+    together by (n, 3, 3) products from their parents'. A far smaller graph than
+    mjx.kinematics (or a loop over bodies), so its derivatives trace and compile fast.
+    Each body has at most one joint: a free joint (a child of the world) or a hinge."""
 
     def __init__(self, mj_model):
         m = mj_model
         self.nbody = m.nbody
-        self.parent = [int(p) for p in m.body_parentid]
-        self.pos = np.array(m.body_pos, dtype=np.float64)
-        self.rot = np.zeros((m.nbody, 3, 3))
+        self.parent = np.array(m.body_parentid, dtype=np.int64)
+        pos = np.array(m.body_pos, dtype=np.float64)
+        rot = np.zeros((m.nbody, 3, 3))
         for b in range(m.nbody):
-            mujoco.mju_quat2Mat(self.rot[b].reshape(-1), m.body_quat[b])
-        self.joints = []  # per body: list of (type, qpos address, axis, anchor)
-        for b in range(m.nbody):
-            js = []
-            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
-                kind = int(m.jnt_type[j])
-                if kind not in (mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_HINGE):
-                    raise ValueError(f"TreeFK supports free and hinge joints, body {b} has "
-                                     f"joint type {kind}")
-                if kind == mujoco.mjtJoint.mjJNT_FREE and self.parent[b] != 0:
+            mujoco.mju_quat2Mat(rot[b].reshape(-1), m.body_quat[b])
+        depth = np.zeros(m.nbody, dtype=np.int64)
+        for b in range(1, m.nbody):
+            depth[b] = depth[self.parent[b]] + 1
+        self.free = []  # (body, qpos address) of free joints
+        adr = np.full(m.nbody, -1, dtype=np.int64)  # hinge qpos address per body
+        axis, anchor = np.zeros((m.nbody, 3)), np.zeros((m.nbody, 3))
+        for b in range(1, m.nbody):
+            if m.body_jntnum[b] > 1:
+                raise ValueError(f"TreeFK supports one joint per body, body {b} has "
+                                 f"{m.body_jntnum[b]}")
+            if m.body_jntnum[b] == 0:
+                continue
+            j = int(m.body_jntadr[b])
+            kind = int(m.jnt_type[j])
+            if kind == mujoco.mjtJoint.mjJNT_FREE:
+                if self.parent[b] != 0:
                     raise ValueError("TreeFK: a free joint must belong to a child of world")
-                js.append((kind, int(m.jnt_qposadr[j]), np.array(m.jnt_axis[j], np.float64),
-                           np.array(m.jnt_pos[j], np.float64)))
-            self.joints.append(js)
+                self.free.append((b, int(m.jnt_qposadr[j])))
+            elif kind == mujoco.mjtJoint.mjJNT_HINGE:
+                adr[b] = int(m.jnt_qposadr[j])
+                axis[b], anchor[b] = m.jnt_axis[j], m.jnt_pos[j]
+            else:
+                raise ValueError(f"TreeFK supports free and hinge joints, body {b} has "
+                                 f"joint type {kind}")
+        free_bodies = {b for b, _ in self.free}
+        # per depth: bodies, parents, fixed offsets, hinge data (jointless: angle 0)
+        self.levels = []
+        for d in range(1, int(depth.max()) + 1 if m.nbody > 1 else 1):
+            bodies = np.array([b for b in range(1, m.nbody)
+                               if depth[b] == d and b not in free_bodies], dtype=np.int64)
+            if len(bodies) == 0:
+                continue
+            K = np.stack([_skew(axis[b]) for b in bodies])
+            self.levels.append(dict(bodies=bodies, parent=self.parent[bodies],
+                                    pos=pos[bodies], rot=rot[bodies], K=K, K2=K @ K,
+                                    hinge=adr[bodies] >= 0, adr=np.maximum(adr[bodies], 0),
+                                    anchor=anchor[bodies]))
+        self.pos, self.rot = pos, rot
         self.ipos = np.array(m.body_ipos, dtype=np.float64)
         self.irot = np.zeros((m.nbody, 3, 3))
         for b in range(m.nbody):
             mujoco.mju_quat2Mat(self.irot[b].reshape(-1), m.body_iquat[b])
+        # a body posed later than its parent: the depth order guarantees it
+        self.order = np.concatenate([[0], [b for b, _ in self.free]]
+                                    + [lv["bodies"] for lv in self.levels]).astype(np.int64)
+        self.inverse_order = np.argsort(self.order)
+        for lv in self.levels:  # where each parent sits in the order
+            lv["parent_slot"] = self.inverse_order[lv["parent"]]
 
     def __call__(self, q):
         """Body frames xpos (nbody, 3), xmat (nbody, 3, 3), and inertial frames xipos
         (nbody, 3), ximat (nbody, 3, 3), as mj_kinematics writes them."""
-        pos, rot = [jnp.zeros(3, q.dtype)], [jnp.eye(3, dtype=q.dtype)]
-        for b in range(1, self.nbody):
-            p_par, r_par = pos[self.parent[b]], rot[self.parent[b]]
-            p = p_par + r_par @ self.pos[b]
-            r = r_par @ self.rot[b]
-            for kind, adr, axis, anchor in self.joints[b]:
-                if kind == mujoco.mjtJoint.mjJNT_FREE:
-                    p, r = q[adr:adr + 3], quat_to_mat(q[adr + 3:adr + 7])
-                else:
-                    a_world = p + r @ anchor
-                    r = r @ _axis_rotation(axis, q[adr])
-                    p = a_world - r @ anchor
-            pos.append(p)
+        dt = q.dtype
+        pos = [jnp.zeros((1, 3), dt)]  # in self.order: world, free bodies, then by depth
+        rot = [jnp.eye(3, dtype=dt)[None]]
+        for b, adr in self.free:
+            pos.append(q[None, adr:adr + 3])
+            rot.append(quat_to_mat(q[adr + 3:adr + 7])[None])
+        for lv in self.levels:
+            p_all, r_all = jnp.concatenate(pos), jnp.concatenate(rot)
+            p_par, r_par = p_all[lv["parent_slot"]], r_all[lv["parent_slot"]]
+            p = p_par + _mv(r_par, jnp.asarray(lv["pos"], dt))
+            r = _mm(r_par, jnp.asarray(lv["rot"], dt))
+            theta = jnp.where(lv["hinge"], q[lv["adr"]], 0.0)[:, None, None]
+            rj = (jnp.eye(3, dtype=dt) + jnp.sin(theta) * lv["K"].astype(dt)
+                  + (1 - jnp.cos(theta)) * lv["K2"].astype(dt))
+            anchor = jnp.asarray(lv["anchor"], dt)
+            a_world = p + _mv(r, anchor)
+            r = _mm(r, rj)
+            pos.append(a_world - _mv(r, anchor))
             rot.append(r)
-        xpos, xmat = jnp.stack(pos), jnp.stack(rot)
-        xipos = xpos + jnp.einsum("bij,bj->bi", xmat, self.ipos)
-        ximat = xmat @ self.irot
+        xpos = jnp.concatenate(pos)[self.inverse_order]
+        xmat = jnp.concatenate(rot)[self.inverse_order]
+        xipos = xpos + _mv(xmat, jnp.asarray(self.ipos, dt))
+        ximat = _mm(xmat, jnp.asarray(self.irot, dt))
         return xpos, xmat, xipos, ximat
 
 
@@ -143,6 +207,9 @@ class Kinematics:
         self.mass = mass
         self.body_mass = np.array(mj_model.body_mass, dtype=np.float64)
         self.body_inertia = np.array(mj_model.body_inertia, dtype=np.float64)
+        self.armature = np.array(mj_model.dof_armature, dtype=np.float64)
+        self.damping = np.array(mj_model.dof_damping, dtype=np.float64)
+        self.gravity = np.array(mj_model.opt.gravity, dtype=np.float64)
 
     @classmethod
     def from_env(cls, env) -> "Kinematics":
@@ -182,6 +249,43 @@ class Kinematics:
             return self._along(self.feet_pos, integrate(q, v, e), v)[1]
 
         return jax.jvp(vel, (jnp.zeros((), q.dtype),), (jnp.ones((), q.dtype),))[1]
+
+    def dynamics(self, q, v):
+        """Rigid-body dynamics at (q, v) for a model without contacts, from TreeFK:
+        M (18, 18) with the rotor armature (mj_fullM), bias (18,) = C(q, v) v + g(q) +
+        damping v (so M a + bias is mj_inverse's qfrc_inverse), and the feet's Jacobian
+        (4, 3, 18) and J_dot v (4, 3). Newton-Euler per body projected through the body
+        Jacobians: M = sum_b m J_p^T J_p + J_w^T I_w J_w, bias = sum_b J_p^T m (a0 - g)
+        + J_w^T (I_w alpha0 + w x I_w w), with (a0, alpha0) the body accelerations at
+        zero generalised acceleration (second derivatives of TreeFK along q (+) v e).
+        A much smaller graph than mjx.inverse + mjx.full_m, and no sparse indexing."""
+        dt = q.dtype
+        b = self.bodies
+
+        def poses(x):
+            xpos, _, xipos, ximat = self.fk(x)
+            return xpos[self.feet], xipos[b], ximat[b]
+
+        zero, one = jnp.zeros((), dt), jnp.ones((), dt)
+
+        def along(e):
+            return jax.jvp(lambda s: poses(integrate(q, v, s)), (e,), (one,))
+
+        ((_, p, R), (_, dp, dR)), (_, (jdv, ddp, ddR)) = jax.jvp(along, (zero,), (one,))
+        jf, jp, jr = jax.jacfwd(lambda d: poses(integrate(q, d)))(jnp.zeros(18, dt))
+        Rt = jnp.swapaxes(R, -1, -2)
+        w = _vee(_mm(dR, Rt))  # (nb, 3) world angular velocities
+        alpha = _vee(_mm(ddR, Rt) + _mm(dR, jnp.swapaxes(dR, -1, -2)))  # d/dt (R_dot R^T)
+        jw = jnp.swapaxes(_vee(_mm(jnp.moveaxis(jr, -1, 1), Rt[:, None])), 1, 2)  # (nb, 3, 18)
+        m = jnp.asarray(self.body_mass[b], dt)
+        iw = _mm(R * jnp.asarray(self.body_inertia[b], dt)[:, None, :], Rt)  # R diag(I) R^T
+        mass = (jnp.einsum("b,bki,bkj->ij", m, jp, jp) + jnp.einsum("bki,bkl,blj->ij", jw, iw, jw)
+                + jnp.diag(jnp.asarray(self.armature, dt)))
+        force = m[:, None] * (ddp - jnp.asarray(self.gravity, dt))
+        torque = _mv(iw, alpha) + jnp.cross(w, _mv(iw, w))
+        bias = (jnp.einsum("bki,bk->i", jp, force) + jnp.einsum("bki,bk->i", jw, torque)
+                + jnp.asarray(self.damping, dt) * v)
+        return mass, bias, jf, jdv
 
     def centroidal(self, q, v):
         """CoM c (3,), CoM velocity (3,), angular momentum about the CoM / mass (3,)."""

@@ -85,6 +85,7 @@ class Expert:
         config.ilqr.validate()
         self.config = config
         self.env = env
+        self._blank_shapes = {}  # blank(): eval_shape of init per input shapes
         self.gait = get_gait(config.gait, **config.gait_overrides)
         self.ccfg = ocp.default_config(config.gait, **config.centroidal)
         self.inertia = ocp.robot_inertia()
@@ -172,9 +173,13 @@ class Expert:
     def blank(self, state: EnvState, command) -> MPCState:
         """An MPC state whose next replan (the first of a rollout) solves cold. Use it
         instead of init when a rollout follows: one solver graph to compile, not two."""
-        shapes = jax.eval_shape(self.init, state, command)
+        key = str(jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (state, command)))
+        shapes = self._blank_shapes.get(key)
+        if shapes is None:  # eval_shape traces a whole solve: once per input shapes
+            shapes = self._blank_shapes[key] = jax.eval_shape(self.init, state, command)
         zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-        return zeros.replace(cold=jnp.array(True))
+        # batched like the state, so the rollout's loops batch in one pass under vmap
+        return pytree.batched_like(zeros.replace(cold=jnp.array(True)), state.data.qpos)
 
     def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
         """Warm-started replan at the state's time (cold if mpc.cold); returns the new

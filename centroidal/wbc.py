@@ -5,21 +5,19 @@ world frame, one per foot (FL, FR, HL, HR); tau (12,) joint torques.
 
     tau = [ID(q_d, v_d, a_d) - sum_j J_j(q_d)^T f_j]_actuated + kp (q_d - q) + kd (v_d - v)
 
-ID is MuJoCo's inverse dynamics (mass matrix with rotor armature, bias forces, joint
-damping) on a copy of the model with contacts disabled, so only the planned forces
-act. The plan (Plan) is piecewise on the knot grid of the MPC: q, v at knots, a and f
-constant per interval, read at any time t by linear interpolation between knots
+ID is the rigid-body inverse dynamics of the model without contacts (mass matrix with
+rotor armature, bias forces, joint damping: Kinematics.dynamics, equal to MuJoCo's
+mj_inverse / mj_fullM to float64 round-off), so only the planned forces act. The plan
+(Plan) is piecewise on the knot grid of the MPC: q, v at knots, a and f constant per
+interval, read at any time t by linear interpolation between knots
 (q(t) = q_k (+) s difference(q_k, q_{k+1}), v(t) = v_k + a_k (t - t_k), s the
 fraction of the interval): the 1 ms interpolation of eq. 3.
 """
 
 from __future__ import annotations
 
-import copy
-
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from centroidal import kinematics as K
 from mjx_solo import pytree
@@ -57,11 +55,6 @@ class WholeBodyController:
         if kp < 0 or kd < 0 or torque_limit <= 0:
             raise ValueError(f"need kp, kd >= 0 and torque_limit > 0, got {kp}, {kd}, "
                              f"{torque_limit}")
-        free = copy.copy(mj_model)
-        free.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        free.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
-        self.model = mjx.put_model(free)
-        self._data = mjx.make_data(self.model)
         self.kin = kin
         self.kp, self.kd, self.torque_limit = kp, kd, torque_limit
         if acceleration not in ("plan", "consistent"):
@@ -70,8 +63,8 @@ class WholeBodyController:
 
     def inverse_dynamics(self, q, v, a):
         """(18,) generalised forces M(q) a + bias(q, v) - passive(v) (no contacts)."""
-        d = self._data.replace(qpos=q, qvel=v, qacc=a)
-        return mjx.inverse(self.model, d).qfrc_inverse
+        mass, bias, _, _ = self.kin.dynamics(q, v)
+        return mass @ a + bias
 
     def feedforward(self, q, v, a, f, contact=None):
         """(12,) joint torques realising (q, v, a) with the contact forces f (4, 3).
@@ -84,15 +77,11 @@ class WholeBodyController:
         kinematic plan (knots 0.05 s apart) otherwise starts moving a foot towards its
         lift-off point while it still carries load, which the feet turn into braking
         forces (measured: up to 2 N against planned +1 N)."""
-        jac = self.kin.feet_jacobian(q)  # (4, 3, 18)
-        d = mjx.inverse(self.model, self._data.replace(qpos=q, qvel=v, qacc=a))
+        m, bias, jac, jdv = self.kin.dynamics(q, v)  # jac (4, 3, 18), jdv (4, 3)
         jtf = jnp.einsum("fij,fi->j", jac, f)
         if self.acceleration == "plan":
-            return (d.qfrc_inverse - jtf)[6:]
-        m = mjx.full_m(self.model, d)
-        bias = d.qfrc_inverse - m @ a
+            return (m @ a + bias - jtf)[6:]
         contact = (jnp.abs(f).sum(-1) > 0).astype(q.dtype) if contact is None else contact
-        jdv = self.kin.feet_jdot_v(q, v)  # (4, 3)
         sel = jnp.eye(18, dtype=q.dtype)[6:].reshape(4, 3, 18)  # leg joint rows
         st = contact[:, None, None]
         rows = jnp.concatenate([m[:6], (st * jac + (1 - st) * sel).reshape(12, 18)])

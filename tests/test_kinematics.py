@@ -1,5 +1,7 @@
 """Whole-body kinematics against MuJoCo C and finite differences, in float64."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -74,6 +76,30 @@ def test_centroidal_momentum_matches_mujoco(setup):
     np.testing.assert_allclose(c, d.subtree_com[base], atol=1e-12)
     np.testing.assert_allclose(vc, d.subtree_linvel[base], atol=1e-10)
     np.testing.assert_allclose(h * env.mass, d.subtree_angmom[base], atol=1e-10)
+
+
+def test_rigid_body_dynamics_match_mujoco_inverse(setup):
+    """M, bias, feet Jacobian and J_dot v of Kinematics.dynamics against mj_fullM and
+    mj_inverse (contacts off) at a random state and acceleration, in float64."""
+    env, q, v = setup
+    m = copy.copy(env.mj_model)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    d = mujoco.MjData(m)
+    a = np.random.default_rng(5).normal(size=18)
+    d.qpos[:], d.qvel[:], d.qacc[:] = q, v, a
+    mujoco.mj_inverse(m, d)
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    with jax.enable_x64(True):
+        kin = K.Kinematics.from_env(env)
+        qj, vj = jnp.asarray(q), jnp.asarray(v)
+        mass, bias, jac, jdv = (np.asarray(x) for x in kin.dynamics(qj, vj))
+        jac_ref, jdv_ref = np.asarray(kin.feet_jacobian(qj)), np.asarray(kin.feet_jdot_v(qj, vj))
+    np.testing.assert_allclose(mass, full, atol=1e-12)
+    np.testing.assert_allclose(mass @ a + bias, d.qfrc_inverse, atol=1e-11)
+    np.testing.assert_allclose(jac, jac_ref, atol=1e-12)
+    np.testing.assert_allclose(jdv, jdv_ref, atol=1e-12)
 
 
 def test_quaternion_maps_round_trip():
