@@ -48,7 +48,8 @@ def plan_at(plan: Plan, t):
 
 
 class WholeBodyController:
-    """Feedforward + PD for one robot (vmap for a batch); static model data only."""
+    """Feedforward + PD for one robot (vmap for a batch); static model data only (the
+    dynamics come from kin, built from the same mj_model)."""
 
     def __init__(self, mj_model: mujoco.MjModel, kin: K.Kinematics, kp: float, kd: float,
                  torque_limit: float, acceleration: str = "consistent"):
