@@ -15,8 +15,9 @@ Residuals (weights named in KinematicWeights, starting from the public trot valu
     control: a.
 Solved by Gauss-Newton iLQR (ilqr.py) from the current measured state.
 
-Kinematics by TreeFK (kinematics.py): about 19 s to compile cold and 10 ms per solve
-on 2 CPU cores (through mjx.kinematics it was 70 s and 35 ms).
+Kinematics by TreeFK (kinematics.py): one solve (trot from q0, 4 iterations) compiles
+in 15.9 s and runs in 17.8 ms on a 2-core AMD EPYC (2026-12-17; through mjx.kinematics
+it once took 70 s and 35 ms on another 2-core CPU).
 Weights: the public trot vectors (state [0, 0, 10, 1000 x3, 1 x12 | 0 x3, 100 x3,
 0.5 x12], control [0, 0, 1000, 500 x3, 1 x12]) times the public regularisation weights
 5e-2 (state) and 1e-5 (control), which scale those vectors as a whole. An earlier
