@@ -38,8 +38,8 @@ def quat_mul(a, b):
 def quat_to_mat(q):
     """(4,) wxyz unit quaternion -> (3, 3) rotation matrix, in vector form:
     R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]x (elementwise products and sums only).
-    The environment keeps its own scalar form (mjx_solo.env.quat_to_mat): its float32
-    MJX-against-C check is sensitive to how XLA fuses the step's program."""
+    A twin of mjx_solo.env.quat_to_mat (scalar form), which the environment keeps
+    unchanged: switching it was not run through the whole suite."""
     w, v = q[0], q[1:]
     eye = jnp.eye(3, dtype=q.dtype)
     vx = jnp.cross(v, eye).T  # [v]x: its column i is v x e_i
@@ -156,15 +156,14 @@ class TreeFK:
                                     pos=pos[bodies], rot=rot[bodies], K=K, K2=K @ K,
                                     hinge=adr[bodies] >= 0, adr=np.maximum(adr[bodies], 0),
                                     anchor=anchor[bodies]))
-        self.pos, self.rot = pos, rot
         self.ipos = np.array(m.body_ipos, dtype=np.float64)
         self.irot = np.zeros((m.nbody, 3, 3))
         for b in range(m.nbody):
             mujoco.mju_quat2Mat(self.irot[b].reshape(-1), m.body_iquat[b])
         # a body posed later than its parent: the depth order guarantees it
-        self.order = np.concatenate([[0], [b for b, _ in self.free]]
-                                    + [lv["bodies"] for lv in self.levels]).astype(np.int64)
-        self.inverse_order = np.argsort(self.order)
+        order = np.concatenate([[0], [b for b, _ in self.free]]
+                               + [lv["bodies"] for lv in self.levels]).astype(np.int64)
+        self.inverse_order = np.argsort(order)
         for lv in self.levels:  # where each parent sits in the order
             lv["parent_slot"] = self.inverse_order[lv["parent"]]
 
@@ -172,7 +171,7 @@ class TreeFK:
         """Body frames xpos (nbody, 3), xmat (nbody, 3, 3), and inertial frames xipos
         (nbody, 3), ximat (nbody, 3, 3), as mj_kinematics writes them."""
         dt = q.dtype
-        pos = [jnp.zeros((1, 3), dt)]  # in self.order: world, free bodies, then by depth
+        pos = [jnp.zeros((1, 3), dt)]  # in pose order: world, free bodies, then by depth
         rot = [jnp.eye(3, dtype=dt)[None]]
         for b, adr in self.free:
             pos.append(q[None, adr:adr + 3])
@@ -296,8 +295,7 @@ class Kinematics:
         R, dR = ximat[b], dmat[b]
         c = (m[:, None] * p).sum(0) / m.sum()
         vc = (m[:, None] * dp).sum(0) / m.sum()
-        w_hat = dR @ jnp.swapaxes(R, -1, -2)  # world angular velocity, skew
-        w = jnp.stack([w_hat[:, 2, 1], w_hat[:, 0, 2], w_hat[:, 1, 0]], -1)
+        w = _vee(dR @ jnp.swapaxes(R, -1, -2))  # world angular velocities
         inertia = self.body_inertia[b]  # principal, in the inertial frame
         i_w = jnp.einsum("bij,bj,bkj,bk->bi", R, inertia, R, w)  # R diag(I) R^T w
         k = (i_w + m[:, None] * jnp.cross(p - c, dp - vc)).sum(0)

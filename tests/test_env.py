@@ -85,7 +85,7 @@ def test_mjx_float32_tracks_mujoco_c(env, rollout, mujoco_c_reference):
     on a 2-core AMD EPYC from step ~300 the FR knee velocity jumps by up to 0.8 rad/s
     for single steps, so the per-step RMS errors are 3.0% (velocities), 1.3%
     (accelerometer) and 1.5% (all sensors), while they stayed under 1% on the CPU this
-    test was first written on (XLA compiles for the host's instruction set). The chatter
+    test was first written on (presumably: XLA compiles for the host's instruction set). The chatter
     averages out: the 10 ms means are within 0.26%, 0.10% and 0.16% (measured here).
     Exactness is checked in float64 (test_mjx_float64_equals_mujoco_c).
     """
