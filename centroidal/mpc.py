@@ -33,6 +33,10 @@ from mjx_solo import pytree
 from mjx_solo.env import EnvState, SoloEnv, quat_yaw
 from mjx_solo.validate import check_array
 
+# push_off: "pd" is eq. 3 as written; "feedforward" drops the joint PD of each leg in
+# its last stance interval before a planned lift-off (see Expert.action). Per gait.
+_PUSH_OFF = {"jump": "feedforward"}
+
 
 @dataclass(frozen=True)
 class ExpertConfig:
@@ -42,6 +46,7 @@ class ExpertConfig:
     weights: W.KinematicWeights | None = None  # None: W.default_weights(gait)
     centroidal: dict = field(default_factory=dict)  # overrides of ocp.default_config
     gait_overrides: dict = field(default_factory=dict)  # overrides of get_gait
+    push_off: str | None = None  # "pd" or "feedforward"; None: the gait's (_PUSH_OFF)
 
 
 @pytree.dataclass
@@ -92,6 +97,9 @@ class Expert:
         self.kin = K.Kinematics.from_env(env)
         self.ctl = wbc.WholeBodyController(env.mj_model, self.kin, self.gait.kp, self.gait.kd,
                                            env.torque_limit)
+        self.push_off = config.push_off or _PUSH_OFF.get(config.gait, "pd")
+        if self.push_off not in ("pd", "feedforward"):
+            raise ValueError(f"push_off must be 'pd' or 'feedforward', got {self.push_off!r}")
         self.weights = config.weights or W.default_weights(config.gait)
         self.problem = W.make_problem(self.kin, self.weights)
         self.n_kin = self.gait.n_kinematic_knots
@@ -113,7 +121,8 @@ class Expert:
         gait = {k: v for k, v in dataclasses.asdict(self.gait).items() if k != "notes"}
         return dict(gait=gait, centroidal=dataclasses.asdict(self.ccfg),
                     kinematic=dataclasses.asdict(self.weights),
-                    ilqr=dataclasses.asdict(self.config.ilqr), delay_ms=self.config.delay_ms)
+                    ilqr=dataclasses.asdict(self.config.ilqr), delay_ms=self.config.delay_ms,
+                    push_off=self.push_off)
 
     # ------------------------------------------------------------------ replan
     def _problem(self, t, q, v, command):
@@ -197,8 +206,14 @@ class Expert:
         """Eq. 3 from the plan at the state's time: (tau (12,) clipped, tau_ff (12,),
         q_d (12,), v_d (12,)), i.e. the torque and the structured action."""
         q_d, v_d, a_d, f, contact = wbc.plan_at(plan, state.t)
+        # push_off "feedforward": a leg in its last stance interval before a lift-off
+        # runs on the feedforward alone. With one acceleration per 0.05 s interval the
+        # kinematic plan already decelerates the leg there for the retraction after
+        # lift-off, and the PD braked the push-off: the jump left the ground at
+        # 0.31 m/s against the 1.2 m/s planned (kd and kp took 0.6 of the knee's 1 N m).
+        off = wbc.liftoff_legs(plan, state.t) if self.push_off == "feedforward" else None
         return self.ctl.torque_parts(q_d, v_d, a_d, f, state.data.qpos, state.data.qvel,
-                                     contact)
+                                     contact, off)
 
     def torque(self, plan: wbc.Plan, state: EnvState):
         """(12,) eq. 3 from the plan at the state's time."""

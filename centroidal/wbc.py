@@ -47,6 +47,14 @@ def plan_at(plan: Plan, t):
     return q, v, plan.a[k], plan.f[k], plan.contact[k]
 
 
+def liftoff_legs(plan: Plan, t):
+    """(4,) 1.0 for each foot that is in stance in the plan's interval at time t and in
+    swing in the next one: the legs in their last stance interval before a lift-off."""
+    n = plan.a.shape[0]
+    k = jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, n - 1)
+    return plan.contact[k] * (1 - plan.contact[jnp.minimum(k + 1, n - 1)])
+
+
 class WholeBodyController:
     """Feedforward + PD for one robot (vmap for a batch); static model data only (the
     dynamics come from kin, built from the same mj_model)."""
@@ -92,10 +100,17 @@ class WholeBodyController:
         a_c = jnp.linalg.solve(rows, rhs)
         return (m @ a_c + bias - jtf)[6:]
 
-    def torque_parts(self, q_des, v_des, a_des, f, q, v, contact=None):
+    def torque_parts(self, q_des, v_des, a_des, f, q, v, contact=None, pd_off=None):
         """Eq. 3 at the measured q (19,), v (18,): (tau (12,) clipped to the torque
-        limit, and its structured parts tau_ff (12,), q_d (12,), v_d (12,) joints)."""
+        limit, and its structured parts tau_ff (12,), q_d (12,), v_d (12,) joints).
+        pd_off (4,), if given: legs (1.0) whose PD targets are their measured joint
+        positions and velocities, so that they run on the feedforward alone (and the
+        structured action still gives tau through eq. 3)."""
         tau_ff = self.feedforward(q_des, v_des, a_des, f, contact)
+        if pd_off is not None:
+            off = jnp.repeat(pd_off, 3) > 0
+            q_des = q_des.at[7:].set(jnp.where(off, q[7:], q_des[7:]))
+            v_des = v_des.at[6:].set(jnp.where(off, v[6:], v_des[6:]))
         tau = tau_ff + self.kp * (q_des[7:] - q[7:]) + self.kd * (v_des[6:] - v[6:])
         tau = jnp.clip(tau, -self.torque_limit, self.torque_limit)
         return tau, tau_ff, q_des[7:], v_des[6:]

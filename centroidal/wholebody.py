@@ -48,6 +48,11 @@ base displacement (true mean about 0.75 m/s): at 1e4 the plan lifted its stance 
 about 3 cm by the lift-off knot and extended the joints at half the measured rate
 (knee 4.0 against 8.6 rad/s), and the joint PD braked the push-off. Take-off in
 closed loop: 0.79 m/s at 1e4, 0.89 at 1e5, 0.94 at 1e6 (planned 1.12).
+Jump: knee_limit 0 -> 1e3 (2026-12-17, with the expert's push_off "feedforward", which
+lets the legs extend almost fully at take-off: knees at -0.8 rad from -1.35). Without
+it the plans in flight flipped knees through straight (FL -1.1 -> +1.5 rad, HR +1.35
+-> -1.5 rad within 0.1 s, torques saturated) and every one of 8 sampled starts fell
+after its first jump; with it 4 of 8 ran 10 s at 0.3 m/s, with 1e4 none did (CPU).
 """
 
 from __future__ import annotations
@@ -81,6 +86,8 @@ class KinematicWeights:
     com: float = 0.0
     momentum: float = 500.0
     terminal_scale: float = 10.0
+    knee_limit: float = 0.0  # on each knee bent less than knee_margin (either way: flip)
+    knee_margin: float = 0.3  # rad
 
     def posture(self) -> np.ndarray:
         return np.array(self.base_pos + self.base_ori + (self.joints,) * 12
@@ -90,7 +97,7 @@ class KinematicWeights:
         return np.array(self.acc_base_lin + self.acc_base_ang + (self.acc_joints,) * 12)
 
 
-_JUMP = KinematicWeights(foot=1e5)
+_JUMP = KinematicWeights(foot=1e5, knee_limit=1e3)
 _GAIT_WEIGHTS = {"jump": _JUMP}
 
 
@@ -119,6 +126,16 @@ def _difference(x, y):
     return jnp.concatenate([K.difference(x[:19], y[:19]), y[19:] - x[19:]])
 
 
+KNEES = np.array([9, 12, 15, 18])  # knee rows of q: FL, FR, HL, HR
+KNEE_SIGN = np.array([1.0, 1.0, -1.0, -1.0])  # front knees bend negative, hind positive
+
+
+def knee_violation(q, margin):
+    """(4,) how far each knee is from being bent by at least margin on its own side
+    [rad]; 0 when it is."""
+    return jnp.maximum(jnp.asarray(KNEE_SIGN, q.dtype) * q[KNEES] + margin, 0.0)
+
+
 def make_problem(kin: K.Kinematics, w: KinematicWeights) -> ilqr.ILQRProblem:
     sw_post = jnp.sqrt(jnp.asarray(w.posture()))
     sw_u = jnp.sqrt(jnp.asarray(w.control()))
@@ -133,11 +150,12 @@ def make_problem(kin: K.Kinematics, w: KinematicWeights) -> ilqr.ILQRProblem:
         c, vc, h = kin.centroidal(q, v)
         feet = kin.feet_pos(q)
         post = jnp.concatenate([K.difference(p.q_nom[k], q), v])
+        knee = [jnp.sqrt(w.knee_limit) * knee_violation(q, w.knee_margin)] if w.knee_limit else []
         return jnp.concatenate([
             jnp.sqrt(w.com) * (c - p.com[k]),
             jnp.sqrt(w.momentum) * jnp.concatenate([vc - p.com_vel[k], h - p.h[k]]),
             jnp.sqrt(w.foot) * (feet - p.feet[k]).reshape(-1),
-            sw_post * post])
+            sw_post * post, *knee])
 
     def residual(x, a, k, p):  # k = T is the terminal knot (a = 0 there)
         last = k == p.dt.shape[0]

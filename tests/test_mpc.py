@@ -118,3 +118,17 @@ def test_bad_inputs_raise_clear_errors(env):
         MPC.Expert(env, MPC.ExpertConfig(delay_ms=50))
     with pytest.raises(ValueError, match="max_iters"):
         MPC.Expert(env, MPC.ExpertConfig(ilqr=ilqr.ILQRConfig(max_iters=0)))
+    with pytest.raises(ValueError, match="push_off"):
+        MPC.Expert(env, MPC.ExpertConfig(push_off="none"))
+
+
+def test_knee_limit_penalises_knees_near_straight_or_flipped(env):
+    """The jump's kinematic cost term: zero while every knee bends by >= the margin on
+    its own side (front negative, hind positive), growing linearly past it."""
+    from centroidal import wholebody as W
+
+    q = jnp.asarray(env.q0, jnp.float32)  # knees -1.35 / +1.35 rad
+    np.testing.assert_array_equal(W.knee_violation(q, 0.3), 0.0)
+    q2 = q.at[W.KNEES].set(jnp.array([-0.1, 0.5, 0.2, -0.4]))
+    np.testing.assert_allclose(W.knee_violation(q2, 0.3), [0.2, 0.8, 0.1, 0.7], atol=1e-6)
+    assert W.default_weights("jump").knee_limit > 0 and W.default_weights("trot").knee_limit == 0

@@ -93,3 +93,38 @@ def test_bad_gains_raise(env):
         wbc.WholeBodyController(env.mj_model, kin, -1.0, 0.1, 2.7)
     with pytest.raises(ValueError, match="acceleration"):
         wbc.WholeBodyController(env.mj_model, kin, 3.0, 0.1, 2.7, "exact")
+
+
+def test_pd_off_legs_run_on_the_feedforward_and_eq3_still_holds(env, ctl):
+    """pd_off: those legs get tau = tau_ff (their PD targets are the measured state),
+    the others the full eq. 3; the structured parts reproduce tau through eq. 3."""
+    c = ctl["consistent"]
+    rng = np.random.default_rng(3)
+    q = env.q0.copy()
+    q[7:] += rng.normal(size=12) * 0.05
+    q_des = q.copy()
+    q_des[7:] += rng.normal(size=12) * 0.1
+    v, v_des = rng.normal(size=18) * 0.5, rng.normal(size=18) * 0.5
+    f = np.zeros((4, 3))
+    f[:, 2] = 6.0
+    args = [jnp.asarray(x, jnp.float32) for x in (q_des, v_des, np.zeros(18), f, q, v)]
+    off = jnp.array([1.0, 0.0, 0.0, 1.0])
+    tau, ff, qd, vd = jax.jit(c.torque_parts)(*args, jnp.ones(4), off)
+    tau_all, ff_all, _, _ = jax.jit(c.torque_parts)(*args, jnp.ones(4))
+    np.testing.assert_allclose(ff, ff_all)
+    legs = np.repeat(np.asarray(off), 3) > 0
+    np.testing.assert_allclose(tau[legs], np.clip(ff[legs], -c.torque_limit, c.torque_limit))
+    np.testing.assert_allclose(tau[~legs], tau_all[~legs])
+    assert np.abs(tau[legs] - tau_all[legs]).max() > 0.05  # the PD did act there
+    eq3 = np.clip(ff + c.kp * (qd - q[7:]) + c.kd * (vd - v[6:]), -c.torque_limit, c.torque_limit)
+    np.testing.assert_allclose(tau, eq3, atol=1e-6)
+
+
+def test_liftoff_legs_are_the_stance_legs_whose_next_interval_is_swing():
+    contact = jnp.array([[1, 1, 1, 1], [1, 0, 1, 0], [0, 0, 1, 1]], jnp.float32)
+    plan = wbc.Plan(t=jnp.array([0.0, 0.05, 0.1, 0.15]), q=jnp.zeros((4, 19)),
+                    v=jnp.zeros((4, 18)), a=jnp.zeros((3, 18)), f=jnp.zeros((3, 4, 3)),
+                    contact=contact)
+    np.testing.assert_array_equal(wbc.liftoff_legs(plan, 0.01), [0, 1, 0, 1])
+    np.testing.assert_array_equal(wbc.liftoff_legs(plan, 0.07), [1, 0, 0, 0])
+    np.testing.assert_array_equal(wbc.liftoff_legs(plan, 0.12), [0, 0, 0, 0])  # last interval
