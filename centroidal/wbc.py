@@ -35,11 +35,15 @@ class Plan:
     contact: jnp.ndarray  # (T, 4) planned stance flags per interval
 
 
+def interval(plan: Plan, t):
+    """() index of the plan's interval holding time t (the last one beyond its end)."""
+    return jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, plan.a.shape[0] - 1)
+
+
 def plan_at(plan: Plan, t):
     """Desired q (19,), v (18,), a (18,), f (4, 3), contact (4,) at time t (beyond the
     last knot the last interval is extrapolated)."""
-    n = plan.a.shape[0]
-    k = jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, n - 1)
+    k = interval(plan, t)
     tau = t - plan.t[k]
     frac = tau / jnp.maximum(plan.t[k + 1] - plan.t[k], 1e-9)
     q = K.integrate(plan.q[k], K.difference(plan.q[k], plan.q[k + 1]), frac)
@@ -50,9 +54,8 @@ def plan_at(plan: Plan, t):
 def liftoff_legs(plan: Plan, t):
     """(4,) 1.0 for each foot that is in stance in the plan's interval at time t and in
     swing in the next one: the legs in their last stance interval before a lift-off."""
-    n = plan.a.shape[0]
-    k = jnp.clip(jnp.searchsorted(plan.t, t, side="right") - 1, 0, n - 1)
-    return plan.contact[k] * (1 - plan.contact[jnp.minimum(k + 1, n - 1)])
+    k = interval(plan, t)
+    return plan.contact[k] * (1 - plan.contact[jnp.minimum(k + 1, plan.a.shape[0] - 1)])
 
 
 class WholeBodyController:
