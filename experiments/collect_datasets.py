@@ -1,6 +1,6 @@
 """Collect the paper-size expert datasets and record their sizes.
 
-    python -m experiments.collect_datasets --out data            # trot, jump, bound
+    python -m experiments.collect_datasets --out datasets          # trot, jump, bound
     python -m experiments.collect_datasets --gaits trot --batch 256 --scale 0.2
 
 For each gait, learning.collect gathers at least the paper's number of samples
@@ -23,7 +23,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 def parse() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gaits", nargs="*", default=["trot", "jump", "bound"])
-    p.add_argument("--out", default="data")
+    p.add_argument("--out", default="datasets")
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--scale", type=float, default=None)
     p.add_argument("--samples", type=int, default=None, help="default: the paper's size")
@@ -39,7 +39,7 @@ def main() -> None:
 
     import jax
 
-    from experiments.results_io import device_name, write_results
+    from experiments.results_io import device_name, meta, write_results
     from learning.collect import PAPER_SAMPLES, CollectConfig, collect
 
     batch = args.batch or (256 if jax.default_backend() != "cpu" else 8)
@@ -63,13 +63,20 @@ def main() -> None:
                          dropped_rollouts=tot["dropped_rollouts"], kept_fraction=round(kept, 4),
                          paper_samples=PAPER_SAMPLES.get(gait), scale=cfg.scale,
                          episode_s=cfg.episode_s, per_point=cfg.per_point, batch=batch,
-                         device=device_name(), wall_s=round(time.perf_counter() - t0, 1)))
+                         device=device_name(), git_commit=meta()["git_commit"],
+                         wall_s=round(time.perf_counter() - t0, 1)))
         print(f"{gait}: {tot['samples']:,} samples, {tot['kept_rollouts']} kept, "
               f"{tot['dropped_rollouts']} dropped ({kept:.0%} kept), "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
-    if not args.no_write:
-        print("wrote", write_results("collect_counts", rows,
-                                    merge_other_devices=not args.drop_other_devices))
+    if args.no_write:
+        return
+    if args.drop_other_devices:
+        path = write_results("collect_counts", rows, merge_other_devices=False)
+    else:  # this device's rows of the gaits not collected now stay
+        from learning.cli import merge_rows
+
+        path = merge_rows("collect_counts", rows, ("gait",))
+    print("wrote", path)
 
 
 if __name__ == "__main__":
