@@ -182,7 +182,8 @@ class Expert:
     def blank(self, state: EnvState, command) -> MPCState:
         """An MPC state whose next replan (the first of a rollout) solves cold. Use it
         instead of init when a rollout follows: one solver graph to compile, not two."""
-        key = str(jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (state, command)))
+        leaves, treedef = jax.tree.flatten((state, command))
+        key = (treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves))
         shapes = self._blank_shapes.get(key)
         if shapes is None:  # eval_shape traces a whole solve: once per input shapes
             shapes = self._blank_shapes[key] = jax.eval_shape(self.init, state, command)

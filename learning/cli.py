@@ -42,6 +42,8 @@ def load_network(path, role: str):
     except FileNotFoundError as e:
         _fail(f"{flag} {path}: {e}. Pass the --out directory of a finished "
               f"`python -m learning.cli train --network {role}` run.")
+    except train.StaleRunError as e:
+        _fail(f"{flag} {e}")
     except ValueError as e:
         _fail(f"{flag} {path}: {e}. The run directory is damaged: retrain it "
               f"(`python -m learning.cli train ... --out {path}` with a fresh directory).")

@@ -26,7 +26,7 @@ import numpy as np
 from learning import schema
 
 FORMAT = "sensorloco-dataset"
-VERSION = 1
+VERSION = 2  # 2: the state's base orientation without yaw (mjx_solo.env.STATE_VERSION)
 MANIFEST = "manifest.json"
 
 
@@ -174,8 +174,10 @@ def read_manifest(out: str | Path) -> dict:
     except json.JSONDecodeError as e:
         raise ValueError(f"{path} is not valid JSON ({e}); the file is corrupt") from None
     if man.get("format") != FORMAT or man.get("version") != VERSION:
+        hint = (" (version 1 stored the state with the base yaw; recollect it with "
+                "`python -m learning.collect`)" if man.get("version") == 1 else "")
         raise ValueError(f"{path}: format {man.get('format')!r} version "
-                         f"{man.get('version')!r}, expected {FORMAT!r} version {VERSION}")
+                         f"{man.get('version')!r}, expected {FORMAT!r} version {VERSION}{hint}")
     return man
 
 

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from learning import actions, networks, schema
 from learning.normalize import Normalizer
+from mjx_solo.env import STATE_VERSION
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     eval_chunk: int = 4096
     unroll: int = 1  # lax.scan unroll of an epoch's minibatch loop: speed only (GPU)
+    state_version: int = STATE_VERSION  # layout of the state it was trained on
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
@@ -78,7 +80,11 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, d: dict) -> TrainConfig:
-        return cls(**d)
+        return cls(**{"state_version": 1, **d})  # runs from before the field: layout 1
+
+
+class StaleRunError(ValueError):
+    """A run trained on another layout of the state than mjx_solo.env.state_vector's."""
 
 
 def split_rollouts(n_rollouts: int, test_fraction: float, seed: int):
@@ -437,6 +443,11 @@ def load(out_dir) -> TrainResult:
     run = read_run(out_dir)
     if run.step is None:
         raise FileNotFoundError(f"{out_dir}: no checkpoint saved yet")
+    if run.config.state_version != STATE_VERSION:
+        raise StaleRunError(f"{out_dir}: trained on states of layout version "
+                            f"{run.config.state_version}, the environment's is {STATE_VERSION} "
+                            "(the base orientation without yaw); retrain it on a dataset "
+                            "collected with this version")
     init = _compiled(_static(run.config))[0]
     state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
     variables = {"params": state.params, "batch_stats": state.batch_stats}

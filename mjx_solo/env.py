@@ -25,6 +25,9 @@ from mjx_solo import sensors as S
 from mjx_solo.validate import check_array
 
 N_STATE = 43  # see state_vector
+# Layout version of state_vector: 1 had the full base quaternion, 2 (2026-12-17) the
+# quaternion without its yaw. Datasets and trained networks record it.
+STATE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,16 @@ def quat_yaw(q: jax.Array) -> jax.Array:
     """() heading angle (rotation about world z) of a (4,) wxyz unit quaternion."""
     w, x, y, z = q
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def quat_without_yaw(q: jax.Array) -> jax.Array:
+    """(4,) wxyz unit quaternion q with its heading removed: R_z(yaw)^T R (roll and
+    pitch only, yaw as in quat_yaw), sign chosen with w >= 0."""
+    half = 0.5 * quat_yaw(q)
+    c, s = jnp.cos(half), jnp.sin(half)
+    w, x, y, z = q
+    r = jnp.stack([c * w + s * z, c * x + s * y, c * y - s * x, c * z - s * w])
+    return jnp.where(r[0] < 0, -r, r)
 
 
 def quat_to_mat(q: jax.Array) -> jax.Array:
@@ -175,7 +188,12 @@ class SoloEnv:
         """(43,) state of the paper's section 3.3 (the phase comes from the caller).
 
         [0]      base height
-        [1:5]    base orientation quaternion wxyz
+        [1:5]    base orientation without its heading, quaternion wxyz (quat_without_yaw:
+                 roll and pitch). Like the horizontal position, the yaw is not observable
+                 from the IMU and encoders (it drifts, paper section 4.2) and not needed on
+                 flat ground, where commands and the feet below are in the heading frame.
+                 With the full quaternion the estimator's yaw error (0.008 in qz, 1.6 std
+                 of the training data) was the largest term of its test loss (jump, CPU).
         [5:11]   base linear and angular velocity, base frame
         [11:23]  joint positions, [23:35] joint velocities
         [35:43]  feet minus base, horizontal (x, y) per foot, in the heading frame
@@ -187,7 +205,8 @@ class SoloEnv:
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         rel = self.foot_positions(state)[:, :2] - d.qpos[None, 0:2]
         rel_h = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
-        return jnp.concatenate([d.qpos[2:3], quat, self.base_velocity_local(state),
+        return jnp.concatenate([d.qpos[2:3], quat_without_yaw(quat),
+                                self.base_velocity_local(state),
                                 d.qpos[7:], d.qvel[6:], rel_h.reshape(-1)])
 
     # ---------------------------------------------------------------- contact

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_solo.env import N_STATE, pd_torque
+from mjx_solo.env import N_STATE, pd_torque, quat_to_mat, quat_without_yaw, quat_yaw
 
 KP, KD = 5.0, 0.2
 N = 500
@@ -184,6 +184,45 @@ def test_state_vector_at_q0(env):
     q[3:7] = [np.cos(0.4), 0, 0, np.sin(0.4)]
     x_yaw = np.asarray(env.state_vector(env.reset(jax.random.PRNGKey(0), q=q)))
     np.testing.assert_allclose(x_yaw[35:], x[35:], atol=1e-6)
+
+
+def _qmul(a, b):
+    """Hamilton product of wxyz quaternions (numpy)."""
+    w1, v1, w2, v2 = a[0], np.asarray(a[1:]), b[0], np.asarray(b[1:])
+    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+
+
+def test_state_is_invariant_to_yaw_and_keeps_roll_and_pitch(env):
+    """The whole state (orientation without yaw, base-frame velocities, heading-frame
+    feet) is the same after turning the robot, and its velocities with it, about world z."""
+    rng = np.random.default_rng(0)
+    roll, pitch = 0.2, -0.15
+    q_rp = np.array([np.cos(pitch / 2), 0, np.sin(pitch / 2), 0])  # R_y(pitch) R_x(roll)
+    q_r = np.array([np.cos(roll / 2), np.sin(roll / 2), 0, 0])
+    quat_rp = _qmul(q_rp, q_r)
+    q = env.q0.copy()
+    q[7:] += rng.uniform(-0.2, 0.2, 12)
+    v = rng.normal(0, 0.5, 18)
+    states = []
+    for yaw in (0.0, 0.7, -2.5, 3.1):
+        q_y = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        qq = q.copy()
+        qq[3:7] = _qmul(q_y, quat_rp)
+        qq[:2] = [1.3 * yaw, -0.4]  # anywhere on the floor
+        vv = v.copy()
+        c, s = np.cos(yaw), np.sin(yaw)
+        vv[:3] = [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]  # world-frame base velocity
+        states.append(np.asarray(env.state_vector(env.reset(jax.random.PRNGKey(0), q=qq, v=vv))))
+    for x in states[1:]:
+        np.testing.assert_allclose(x, states[0], atol=2e-5)
+    np.testing.assert_allclose(states[0][1:5], quat_rp, atol=1e-6)  # roll, pitch kept
+    for quat in ([0.0, 0.3, 0.1, -0.95], [-0.9, 0.1, 0.0, 0.42]):
+        quat = jnp.asarray(quat) / jnp.linalg.norm(jnp.asarray(quat))
+        r = np.asarray(quat_without_yaw(quat))
+        assert r[0] >= 0 and abs(float(quat_yaw(jnp.asarray(r)))) < 1e-6
+        # the same rotation up to a turn about world z
+        tilt = np.asarray(quat_to_mat(quat))[2], np.asarray(quat_to_mat(jnp.asarray(r)))[2]
+        np.testing.assert_allclose(*tilt, atol=1e-6)
 
 
 def test_failure_detection(env):

@@ -58,6 +58,14 @@ def test_another_expert_is_refused_and_legacy_manifests_resume(tmp_path):
     assert store.ShardWriter(tmp_path / "b", CONFIG, {}, expert=expert).done == {0}
 
 
+def test_a_dataset_of_the_old_state_layout_asks_for_a_recollection(tmp_path):
+    store.ShardWriter(tmp_path, CONFIG, {}).write(0, fake(1), 0)
+    man = json.loads((tmp_path / store.MANIFEST).read_text())
+    (tmp_path / store.MANIFEST).write_text(json.dumps({**man, "version": 1}))
+    with pytest.raises(ValueError, match="version 1 stored the state with the base yaw"):
+        store.load(tmp_path)
+
+
 def test_corrupt_partial_and_missing_files_give_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a dataset directory"):
         store.load(tmp_path)

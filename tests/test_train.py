@@ -148,6 +148,12 @@ def test_bad_checkpoint_directories(data, tmp_path):
     out = tmp_path / "run"
     T.train_many(replace(TINY, epochs=1), data, out_dir=out, verbose=False)
     shutil.copytree(out, tmp_path / "run2")
+    shutil.copytree(out, tmp_path / "old")  # a run from before STATE_VERSION 2
+    meta = json.loads((tmp_path / "old" / "config.json").read_text())
+    del meta["config"]["state_version"]
+    (tmp_path / "old" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(T.StaleRunError, match="layout version 1.*retrain"):
+        T.load(tmp_path / "old")
     (out / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="corrupt config.json"):
         T.load(out)
