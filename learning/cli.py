@@ -154,18 +154,19 @@ def cmd_train(a) -> None:
 
 
 def cmd_evaluate(a) -> None:
-    from experiments.results_io import device_name
+    from experiments.results_io import device_name, meta
     from learning import evaluate as E
     from learning import push as PU
     from learning import timing
     from learning.evaluate import EvalConfig, evaluate
-    from mjx_solo.env import SoloEnv
+    from mjx_solo.env import STATE_VERSION, SoloEnv
 
     try:
         cfg = EvalConfig(gait=a.gait, episodes=a.episodes, seconds=a.seconds, scale=a.scale,
                          seed=a.seed).resolved()
     except ValueError as e:
         _fail(str(e))
+    commit = meta()["git_commit"]  # the code this run imports (HEAD may move while it runs)
     env = SoloEnv()
     ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end)
     points = nominal_points(env, a.gait, a.points) if a.points else None
@@ -175,7 +176,7 @@ def cmd_evaluate(a) -> None:
         _fail(str(e))
     dev = device_name()
     run = dict(device=dev, seconds=cfg.seconds, scale=cfg.scale, seed=cfg.seed,
-               command_v=cfg.velocity)
+               command_v=cfg.velocity, git_commit=commit, state_version=STATE_VERSION)
     rows = [] if res["expert"] is None else [
         dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
     trained = {role: train_epochs(p) for role, p in (("policy", a.policy),
