@@ -7,7 +7,12 @@ outputs, so losses of different action spaces are comparable (the paper's Fig. 3
 
 A feature whose training std is below `abs_floor + rel_floor * |mean|` carries no
 information; its std is set to 1 (not to the floor), so a value seen only at test time
-is shifted by the mean but never amplified by 1 / floor.
+is shifted by the mean but never amplified by 1 / floor. The floors (1e-4, 1e-3) sit
+below every informative feature of the datasets (the smallest: 0.0025 m, feet of the
+jump in place) and above the second-order components of a unit quaternion: the state's
+w and z of the yaw-free orientation vary by 5.5e-5 and 3.5e-5 (jump). With the former
+floors (1e-6, 1e-6) those were scaled by 1/std, so a roll and pitch of 0.05 rad, which
+a policy can drift into in closed loop, reached the network as 10-20 std.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ class Normalizer:
     std: jnp.ndarray
 
     @classmethod
-    def fit(cls, x, abs_floor: float = 1e-6, rel_floor: float = 1e-6) -> Normalizer:
+    def fit(cls, x, abs_floor: float = 1e-4, rel_floor: float = 1e-3) -> Normalizer:
         """x: (..., d) training samples -> Normalizer of width d (statistics in float64)."""
         x = np.asarray(x, dtype=np.float64)
         if x.ndim < 1 or x.size == 0:
