@@ -39,9 +39,11 @@ def main() -> None:
 
     import jax
 
-    from experiments.results_io import device_name, meta, write_results
+    from experiments.results_io import device_name, meta
+    from learning.cli import merge_rows
     from learning.collect import PAPER_SAMPLES, CollectConfig, collect
 
+    commit = meta()["git_commit"]  # the code this run imports (HEAD may move while it runs)
     batch = args.batch or (256 if jax.default_backend() != "cpu" else 8)
     rows = []
     for gait in args.gaits:
@@ -63,19 +65,15 @@ def main() -> None:
                          dropped_rollouts=tot["dropped_rollouts"], kept_fraction=round(kept, 4),
                          paper_samples=PAPER_SAMPLES.get(gait), scale=cfg.scale,
                          episode_s=cfg.episode_s, per_point=cfg.per_point, batch=batch,
-                         device=device_name(), git_commit=meta()["git_commit"],
+                         device=device_name(), git_commit=commit,
                          wall_s=round(time.perf_counter() - t0, 1)))
         print(f"{gait}: {tot['samples']:,} samples, {tot['kept_rollouts']} kept, "
               f"{tot['dropped_rollouts']} dropped ({kept:.0%} kept), "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     if args.no_write:
         return
-    if args.drop_other_devices:
-        path = write_results("collect_counts", rows, merge_other_devices=False)
-    else:  # this device's rows of the gaits not collected now stay
-        from learning.cli import merge_rows
-
-        path = merge_rows("collect_counts", rows, ("gait",))
+    # this device's rows of the gaits not collected now stay
+    path = merge_rows("collect_counts", rows, ("gait",), drop_others=args.drop_other_devices)
     print("wrote", path)
 
 

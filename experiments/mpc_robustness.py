@@ -47,7 +47,7 @@ def main() -> None:
 
     import numpy as np
 
-    from experiments.results_io import RESULTS, device_name, write_results
+    from experiments.results_io import RESULTS, device_name
     from learning.cli import merge_rows
     from learning.collect import CollectConfig, Collector
 
@@ -90,10 +90,8 @@ def main() -> None:
                   f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
     if args.no_write:
         return
-    if args.drop_other_devices:
-        path = write_results("mpc_robustness", rows, merge_other_devices=False)
-    else:  # this device's rows of other gaits or batch sizes stay (a jump-only rerun
-        path = merge_rows("mpc_robustness", rows, ("gait", "n"))  # keeps trot's)
+    # this device's rows of other gaits or batch sizes stay (a jump-only rerun keeps trot's)
+    path = merge_rows("mpc_robustness", rows, ("gait", "n"), drop_others=args.drop_other_devices)
     print("wrote", path)
     plot(json.loads(path.read_text())["rows"], curves, RESULTS / "mpc_robustness.png")
 

@@ -86,10 +86,15 @@ def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=No
     return out
 
 
-def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None):
-    """write_results, keeping this device's earlier rows whose key differs."""
+def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None,
+               drop_others: bool = False):
+    """write_results, keeping this device's earlier rows whose key differs (drop_others:
+    keep no earlier row of any device, e.g. after a change of the expert)."""
     from experiments import results_io
 
+    if drop_others:
+        return results_io.write_results(name, rows, Path(out_dir) if out_dir else None,
+                                        merge_other_devices=False)
     path = Path(out_dir or results_io.RESULTS) / f"{name}.json"
     dev = results_io.device_name()
     old = []

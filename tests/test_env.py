@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from centroidal.kinematics import quat_mul
 from mjx_solo.env import N_STATE, pd_torque, quat_to_mat, quat_without_yaw, quat_yaw
 
 KP, KD = 5.0, 0.2
@@ -186,12 +187,6 @@ def test_state_vector_at_q0(env):
     np.testing.assert_allclose(x_yaw[35:], x[35:], atol=1e-6)
 
 
-def _qmul(a, b):
-    """Hamilton product of wxyz quaternions (numpy)."""
-    w1, v1, w2, v2 = a[0], np.asarray(a[1:]), b[0], np.asarray(b[1:])
-    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
-
-
 def test_state_is_invariant_to_yaw_and_keeps_roll_and_pitch(env):
     """The whole state (orientation without yaw, base-frame velocities, heading-frame
     feet) is the same after turning the robot, and its velocities with it, about world z."""
@@ -199,7 +194,7 @@ def test_state_is_invariant_to_yaw_and_keeps_roll_and_pitch(env):
     roll, pitch = 0.2, -0.15
     q_rp = np.array([np.cos(pitch / 2), 0, np.sin(pitch / 2), 0])  # R_y(pitch) R_x(roll)
     q_r = np.array([np.cos(roll / 2), np.sin(roll / 2), 0, 0])
-    quat_rp = _qmul(q_rp, q_r)
+    quat_rp = np.asarray(quat_mul(jnp.asarray(q_rp), jnp.asarray(q_r)))
     q = env.q0.copy()
     q[7:] += rng.uniform(-0.2, 0.2, 12)
     v = rng.normal(0, 0.5, 18)
@@ -207,7 +202,7 @@ def test_state_is_invariant_to_yaw_and_keeps_roll_and_pitch(env):
     for yaw in (0.0, 0.7, -2.5, 3.1):
         q_y = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
         qq = q.copy()
-        qq[3:7] = _qmul(q_y, quat_rp)
+        qq[3:7] = np.asarray(quat_mul(jnp.asarray(q_y), jnp.asarray(quat_rp)))
         qq[:2] = [1.3 * yaw, -0.4]  # anywhere on the floor
         vv = v.copy()
         c, s = np.cos(yaw), np.sin(yaw)
