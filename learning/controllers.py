@@ -28,6 +28,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
@@ -56,6 +57,10 @@ class Controller:
     policy: Predictor | None = None
     estimator: Predictor | None = None
     end_to_end: Predictor | None = None
+    # "estimator" kind only, diagnostics: (ns,) 1 where the policy gets the estimator's
+    # component, 0 where it gets the ground truth (None: the estimate throughout).
+    # All zeros runs the estimator in the shadow of a policy on the true state.
+    est_mask: jax.Array | None = None
 
     def init(self, env_state, phase):
         """Carry before the first step: {"hist" (H nm,), "first" (), "estimate" (ns,)}."""
@@ -83,7 +88,8 @@ class Controller:
             x = jnp.concatenate([hist, ph])
             if self.kind == "estimator":
                 est = networks.apply(self.estimator, x)
-                a = networks.apply(self.policy, jnp.concatenate([est, ph]))
+                seen = est if self.est_mask is None else state + self.est_mask * (est - state)
+                a = networks.apply(self.policy, jnp.concatenate([seen, ph]))
             else:
                 est, a = carry["estimate"], networks.apply(self.end_to_end, x)
             carry = dict(hist=hist, first=jnp.array(False), estimate=est)
@@ -106,6 +112,27 @@ def with_gains(ctrl: Controller, pd: actions.PDGains | None = None,
     if tracking is not None:
         g = g.at[2:4].set(jnp.array([tracking.kp, tracking.kd], jnp.float32))
     return ctrl.replace(gains=g)
+
+
+def with_estimated(ctrl: Controller, components) -> Controller:
+    """An "estimator" controller whose policy gets the estimate only on the state
+    components `components` (indices or a boolean (ns,) mask) and the ground truth on
+    the others; the estimator still runs on every step (its output in carry["estimate"]).
+    A value, not compiled in: every choice of components shares one compiled rollout."""
+    if ctrl.kind != "estimator":
+        raise ValueError(f"with_estimated needs an 'estimator' controller, got {ctrl.kind!r}")
+    idx = np.asarray(components)
+    if idx.dtype == bool:
+        if idx.shape != (STATE_DIM,):
+            raise ValueError(f"a boolean component mask must be ({STATE_DIM},), got {idx.shape}")
+        mask = idx.astype(np.float32)
+    else:
+        idx = idx.astype(int).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= STATE_DIM):
+            raise ValueError(f"state components must be in [0, {STATE_DIM}), got {idx}")
+        mask = np.zeros(STATE_DIM, np.float32)
+        mask[idx] = 1.0
+    return ctrl.replace(est_mask=jnp.asarray(mask))
 
 
 def _io(p: Predictor) -> tuple[int, int]:
@@ -236,4 +263,4 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
 
 
 __all__ = ["Controller", "KINDS", "Log", "batched_rollout", "make_controller", "n_hist_of",
-           "rollout", "start_state", "with_gains"]
+           "rollout", "start_state", "with_estimated", "with_gains"]

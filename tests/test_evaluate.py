@@ -207,6 +207,39 @@ def test_pd_and_structured_policies_give_the_known_torque(env):
     np.testing.assert_allclose(got, want, atol=1e-4)
 
 
+def test_with_estimated_gives_the_policy_truth_outside_the_chosen_components(env):
+    rng = np.random.default_rng(1)
+    state = jnp.asarray(rng.normal(0, 0.5, 43), jnp.float32)
+    meas = jnp.asarray(rng.normal(0, 0.5, 30), jnp.float32)
+    pol = predictor("policy")
+    est_c = C.make_controller(env, "trot", "estimator", "pd", policy=pol,
+                              estimator=predictor("estimator", seed=1))
+    st_c = C.make_controller(env, "trot", "state", "pd", policy=pol)
+    carry = est_c.init(None, 0.0)
+    tau_est, out = est_c.act_core(carry, state, meas, 0.2, None, None)
+    estimate = out["estimate"]
+
+    def on_state(x):  # the state policy on x, acting through the encoders as est_c does
+        return st_c.act_core(st_c.init(None, 0.0), x, meas, 0.2, meas[6:18], meas[18:30])[0]
+
+    tau_none, out_none = C.with_estimated(est_c, []).act_core(carry, state, meas, 0.2, None, None)
+    np.testing.assert_allclose(tau_none, on_state(state), atol=1e-5)
+    np.testing.assert_allclose(out_none["estimate"], estimate, atol=1e-6)  # still runs
+    tau_all, _ = C.with_estimated(est_c, np.ones(43, bool)).act_core(carry, state, meas, 0.2,
+                                                                     None, None)
+    np.testing.assert_allclose(tau_all, tau_est, atol=1e-5)
+    tau_vel, _ = C.with_estimated(est_c, range(5, 8)).act_core(carry, state, meas, 0.2,
+                                                               None, None)
+    np.testing.assert_allclose(tau_vel, on_state(state.at[5:8].set(estimate[5:8])), atol=1e-5)
+    assert not np.allclose(tau_vel, tau_none, atol=1e-3)
+    with pytest.raises(ValueError, match="needs an 'estimator' controller"):
+        C.with_estimated(st_c, [0])
+    with pytest.raises(ValueError, match=r"must be in \[0, 43\)"):
+        C.with_estimated(est_c, [43])
+    with pytest.raises(ValueError, match=r"mask must be \(43,\)"):
+        C.with_estimated(est_c, np.ones(3, bool))
+
+
 def test_end_to_end_step_and_timing(env):
     c = C.make_controller(env, "trot", "end_to_end", "pd", end_to_end=predictor("end_to_end"))
     assert c.n_hist == H
