@@ -10,7 +10,9 @@ linear velocity, angular velocity, joint positions, joint velocities, feet) the 
 gets the estimator's value of that group and the true value of the rest
 (controllers.with_estimated), from the same perturbed starts as learning.cli evaluate;
 "none" runs the estimator in the shadow of a policy on the true state (the PD law still
-uses the noisy encoders, as on the robot), "all" is the estimator controller itself.
+uses the noisy encoders, as on the robot), "all" is the estimator controller itself,
+"unmeasured" estimates only what no sensor measures (height, orientation, linear
+velocity, feet; the gyro and encoders give the rest, here their noise-free values).
 Every run also records the estimator's closed-loop error per group (mean |estimate -
 truth| over the steps before a failure, in units of the training data's std), beside
 its error on the dataset's test rollouts when --data is given (the split of training).
@@ -30,6 +32,8 @@ GROUPS = {  # slices of SoloEnv.state_vector
     "height": (0, 1), "orientation": (1, 5), "lin_vel": (5, 8), "ang_vel": (8, 11),
     "joint_pos": (11, 23), "joint_vel": (23, 35), "feet": (35, 43),
 }
+# The groups the sensors do not measure (gyro: angular velocity; encoders: joints).
+UNMEASURED = ("height", "orientation", "lin_vel", "feet")
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -41,8 +45,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--runs", nargs="*", default=["none", "all", *GROUPS],
-                   help="which of none, all and the groups to run")
+    p.add_argument("--runs", nargs="*", default=["none", "all", *GROUPS, "unmeasured"],
+                   help="which of none, all, the groups and unmeasured (the groups no "
+                        "sensor measures) to run")
     p.add_argument("--results-dir", default=None)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
@@ -124,6 +129,21 @@ def plot(rows, path) -> None:
     plt.close(fig)
 
 
+def replot(path, gait: str) -> None:
+    """The plot of every row of this device and gait in the results file (runs of
+    several calls together), in the order of the --runs default."""
+    import json
+
+    from experiments import results_io
+
+    order = ["none", "all", *GROUPS, "unmeasured"]
+    dev = results_io.device_name()
+    rows = [r for r in json.loads(path.read_text())["rows"]
+            if r["gait"] == gait and r.get("device") == dev]
+    rows.sort(key=lambda r: order.index(r["estimated"]))
+    plot(rows, path.with_suffix(".png"))
+
+
 def main(argv=None) -> None:
     args = parse(argv)
     import jax
@@ -134,10 +154,10 @@ def main(argv=None) -> None:
     from learning.controllers import make_controller, with_estimated
     from mjx_solo.env import SoloEnv
 
-    unknown = set(args.runs) - {"none", "all", *GROUPS}
+    unknown = set(args.runs) - {"none", "all", "unmeasured", *GROUPS}
     if unknown:
         raise SystemExit(f"error: unknown --runs {sorted(unknown)}; choose from none, all, "
-                         f"{', '.join(GROUPS)}")
+                         f"unmeasured, {', '.join(GROUPS)}")
     env = SoloEnv()
     pol, pcfg = cli.load_network(args.policy, "policy")
     est, _ = cli.load_network(args.estimator, "estimator")
@@ -151,7 +171,8 @@ def main(argv=None) -> None:
                        seed=args.seed).resolved()
     ctrls = {}
     for name in args.runs:
-        idx = {"none": [], "all": list(range(43))}.get(name)
+        idx = {"none": [], "all": list(range(43)),
+               "unmeasured": [i for g in UNMEASURED for i in range(*GROUPS[g])]}.get(name)
         if idx is None:
             idx = list(range(*GROUPS[name]))
         ctrls[name] = with_estimated(base, idx)
@@ -187,7 +208,7 @@ def main(argv=None) -> None:
     if not args.no_write:
         path = cli.merge_rows("estimator_ablation", rows, ("gait", "estimated"),
                               args.results_dir)
-        plot(rows, path.with_suffix(".png"))
+        replot(path, args.gait)
         print("wrote", path)
 
 
