@@ -187,7 +187,8 @@ def cmd_evaluate(a) -> None:
     trained = {role: train_epochs(p) for role, p in (("policy", a.policy),
                ("estimator", a.estimator), ("end_to_end", a.end_to_end)) if p}
     rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name],
-                  train_epochs=trained) for name, c in ctrls.items()]
+                  train_epochs=trained, **({"measured": c.measured} if c.kind == "estimator"
+                                           else {})) for name, c in ctrls.items()]
     push_rows, time_rows = [], []
     if a.push:
         pcfg = PU.PushConfig(episodes=a.push_episodes, iters=a.push_iters)

@@ -10,7 +10,9 @@ A controller is a pytree (network weights are leaves, the rest static) with
 and kinds
     "zero"       tau = 0 (tests)
     "state"      policy([state_vector, phase]) on the ground-truth state (section 4.1)
-    "estimator"  state_hat = estimator([hist, phase]); policy([state_hat, phase]) (4.2)
+    "estimator"  state_hat = estimator([hist, phase]); policy([state_hat, phase]) (4.2);
+                 by default state_hat takes the angular velocity and joints from the
+                 gyro and encoders (measured=True, networks.with_measured)
     "end_to_end" end_to_end([hist, phase]) (4.3)
 hist (H nm,) is the closed-loop measurement history (networks.init_history at the
 first step, networks.push_history after), the same as networks.measurement_history
@@ -61,6 +63,9 @@ class Controller:
     # component, 0 where it gets the ground truth (None: the estimate throughout).
     # All zeros runs the estimator in the shadow of a policy on the true state.
     est_mask: jax.Array | None = None
+    # "estimator" kind: the state's measured components (gyro, encoders) come from the
+    # measurement, the network's estimate only for the rest (networks.with_measured)
+    measured: bool = struct.field(pytree_node=False, default=False)
 
     def init(self, env_state, phase):
         """Carry before the first step: {"hist" (H nm,), "first" (), "estimate" (ns,)}."""
@@ -88,6 +93,8 @@ class Controller:
             x = jnp.concatenate([hist, ph])
             if self.kind == "estimator":
                 est = networks.apply(self.estimator, x)
+                if self.measured:
+                    est = networks.with_measured(est, meas)
                 seen = est if self.est_mask is None else state + self.est_mask * (est - state)
                 a = networks.apply(self.policy, jnp.concatenate([seen, ph]))
             else:
@@ -158,9 +165,14 @@ def n_hist_of(p: Predictor, name: str) -> int:
 
 def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd", *,
                     policy=None, estimator=None, end_to_end=None,
-                    pd_gains: actions.PDGains = actions.PDGains()) -> Controller:
+                    pd_gains: actions.PDGains = actions.PDGains(),
+                    measured: bool = True) -> Controller:
     """A controller of `kind` for `gait` (its period, and its eq. 3 kp, kd for the
     structured space), checking the networks' input/output widths against the mode.
+    measured ("estimator" kind): the gyro and encoders give the state's angular velocity
+    and joints, the estimator the rest (False: the estimator's output throughout; on
+    jump, 60-epoch networks, 2-core CPU: 32% of 50 episodes x 5 s with the true values
+    of those components against 14% without, experiments/estimator_ablation.py).
     The gains are values (Controller.gains), not compiled in: with_gains gives another
     controller of the same compiled rollout."""
     g = get_gait(gait)
@@ -179,7 +191,7 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
             raise ValueError("the 'estimator' controller needs an estimator network")
         h = n_hist_of(estimator, "estimator")
         _check("estimator", estimator, h * MEAS_DIM + 1, STATE_DIM, "a state estimator")
-        c = c.replace(estimator=estimator, n_hist=h)
+        c = c.replace(estimator=estimator, n_hist=h, measured=bool(measured))
     if kind == "end_to_end":
         if end_to_end is None:
             raise ValueError("the 'end_to_end' controller needs an end_to_end network")

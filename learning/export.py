@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learning.networks import MEAS_DIM, STATE_DIM
+from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE, STATE_DIM
 
 FORMAT = "sensorloco-controller-v1"
 BN_EPS = 1e-5  # flax.linen.BatchNorm's default epsilon
@@ -65,6 +65,7 @@ def from_controller(ctrl) -> dict:
         raise ValueError(f"only proprioceptive controllers ('estimator', 'end_to_end') can "
                          f"be exported, got kind {ctrl.kind!r} (it reads the simulator's state)")
     out = dict(kind=ctrl.kind, action_space=ctrl.action_space, n_hist=int(ctrl.n_hist),
+               measured=bool(ctrl.measured),
                period=float(ctrl.period), gains=np.asarray(ctrl.gains, np.float32).tolist(),
                torque_limit=float(ctrl.env.torque_limit))
     if ctrl.kind == "estimator":
@@ -130,6 +131,7 @@ class NumpyController:
     def __init__(self, header: dict, stages):
         self.kind, self.space = header["kind"], header["action_space"]
         self.n_hist = int(header["n_hist"])
+        self.measured = bool(header.get("measured", False))  # files from before: False
         self.period = float(header["period"])
         self.kp, self.kd, self.kp_track, self.kd_track = (float(g) for g in header["gains"])
         self.limit = float(header["torque_limit"])
@@ -172,6 +174,8 @@ class NumpyController:
             x0[h - MEAS_DIM:h] = meas
         x0[h] = x1[-1] = phase
         first = self._chain(self.stages[0], self._bufs[0], x0)
+        if self.kind == "estimator" and self.measured:
+            first[MEASURED_STATE] = meas[MEASURED_MEAS]
         x1[:-1] = first
         if self.kind == "estimator":
             self.estimate = first

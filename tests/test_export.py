@@ -33,12 +33,13 @@ def predictor(name, space, seed):
     return networks.Predictor(net, v, norm(d_in), norm(d_out))
 
 
-@pytest.mark.parametrize("kind,space", [("estimator", "pd"), ("estimator", "structured"),
-                                        ("end_to_end", "torque")])
-def test_numpy_export_equals_the_controller(env, kind, space, tmp_path):
+@pytest.mark.parametrize("kind,space,measured", [
+    ("estimator", "pd", True), ("estimator", "pd", False), ("estimator", "structured", True),
+    ("end_to_end", "torque", True)])
+def test_numpy_export_equals_the_controller(env, kind, space, measured, tmp_path):
     if kind == "estimator":
         ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
-                                 estimator=predictor("estimator", space, 1))
+                                 estimator=predictor("estimator", space, 1), measured=measured)
     else:
         ctrl = C.make_controller(env, "trot", kind, space,
                                  end_to_end=predictor("end_to_end", space, 2))
@@ -54,6 +55,9 @@ def test_numpy_export_equals_the_controller(env, kind, space, tmp_path):
         want, carry = step(carry, jnp.asarray(meas), phase)
         got = pol.step(meas, phase)
         np.testing.assert_allclose(got, np.asarray(want), atol=2e-4, rtol=1e-4)
+        if kind == "estimator":
+            np.testing.assert_allclose(pol.estimate, np.asarray(carry["estimate"]),
+                                       atol=2e-4, rtol=1e-4)
     assert np.abs(got).max() <= env.torque_limit
 
 
