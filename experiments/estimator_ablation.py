@@ -163,7 +163,7 @@ def main(argv=None) -> None:
     est, _ = cli.load_network(args.estimator, "estimator")
     est_res = train.load(args.estimator)
     base = make_controller(env, args.gait, "estimator", pcfg.action_space, policy=pol,
-                           estimator=est, measured=False)  # the network's own estimate
+                           estimator=est)  # the network's own estimate (measured=False)
     test_err = {}
     if args.data:
         test_err = {f"test_{k}": v for k, v in test_split_error(est_res, args.data).items()}

@@ -11,8 +11,8 @@ and kinds
     "zero"       tau = 0 (tests)
     "state"      policy([state_vector, phase]) on the ground-truth state (section 4.1)
     "estimator"  state_hat = estimator([hist, phase]); policy([state_hat, phase]) (4.2);
-                 by default state_hat takes the angular velocity and joints from the
-                 gyro and encoders (measured=True, networks.with_measured)
+                 with measured=True state_hat takes the angular velocity and joints
+                 from the gyro and encoders (networks.with_measured)
     "end_to_end" end_to_end([hist, phase]) (4.3)
 hist (H nm,) is the closed-loop measurement history (networks.init_history at the
 first step, networks.push_history after), the same as networks.measurement_history
@@ -166,13 +166,14 @@ def n_hist_of(p: Predictor, name: str) -> int:
 def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd", *,
                     policy=None, estimator=None, end_to_end=None,
                     pd_gains: actions.PDGains = actions.PDGains(),
-                    measured: bool = True) -> Controller:
+                    measured: bool = False) -> Controller:
     """A controller of `kind` for `gait` (its period, and its eq. 3 kp, kd for the
     structured space), checking the networks' input/output widths against the mode.
     measured ("estimator" kind): the gyro and encoders give the state's angular velocity
-    and joints, the estimator the rest (False: the estimator's output throughout; on
-    jump, 60-epoch networks, 2-core CPU: 32% of 50 episodes x 5 s with the true values
-    of those components against 14% without, experiments/estimator_ablation.py).
+    and joints, the estimator the rest (default False: the estimator's output throughout,
+    as in the paper). On jump (60-epoch networks, 2-core CPU) the true values of those
+    components lift 14% to 32% of 50 episodes x 5 s (experiments/estimator_ablation.py),
+    but the noisy measurements do not: 2% of 100 x 10 s against 5% without.
     The gains are values (Controller.gains), not compiled in: with_gains gives another
     controller of the same compiled rollout."""
     g = get_gait(gait)

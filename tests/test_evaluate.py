@@ -232,14 +232,14 @@ def test_with_estimated_and_measured_components(env):
                                                                None, None)
     np.testing.assert_allclose(tau_vel, on_state(state.at[5:8].set(estimate[5:8])), atol=1e-5)
     assert not np.allclose(tau_vel, tau_none, atol=1e-3)
-    # the default estimator controller takes the gyro and encoders from the measurement
-    raw = C.make_controller(env, "trot", "estimator", "pd", policy=pol,
-                            estimator=predictor("estimator", seed=1), measured=False)
-    raw_est = raw.act_core(carry, state, meas, 0.2, None, None)[1]["estimate"]
-    np.testing.assert_allclose(estimate[8:35], meas[3:30])
-    np.testing.assert_allclose(estimate[:8], raw_est[:8], atol=1e-6)
-    np.testing.assert_allclose(estimate[35:], raw_est[35:], atol=1e-6)
-    assert not np.allclose(raw_est[8:35], meas[3:30], atol=1e-2)
+    # measured=True takes the gyro and encoders from the measurement
+    sens = C.make_controller(env, "trot", "estimator", "pd", policy=pol,
+                             estimator=predictor("estimator", seed=1), measured=True)
+    sens_est = sens.act_core(carry, state, meas, 0.2, None, None)[1]["estimate"]
+    np.testing.assert_allclose(sens_est[8:35], meas[3:30])
+    np.testing.assert_allclose(sens_est[:8], estimate[:8], atol=1e-6)
+    np.testing.assert_allclose(sens_est[35:], estimate[35:], atol=1e-6)
+    assert not np.allclose(estimate[8:35], meas[3:30], atol=1e-2)
     with pytest.raises(ValueError, match="needs an 'estimator' controller"):
         C.with_estimated(st_c, [0])
     with pytest.raises(ValueError, match=r"must be in \[0, 43\)"):
