@@ -140,7 +140,8 @@ def cmd_train(a) -> None:
     except (FileNotFoundError, ValueError) as e:
         _fail(f"--data {' '.join(a.data)}: {e}")
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
-              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0], unroll=a.unroll)
+              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0], unroll=a.unroll,
+              input_noise=a.input_noise)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -246,6 +247,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--seeds", type=int, nargs="+", default=[0])
     t.add_argument("--unroll", type=int, default=1,
                    help="unroll of the epoch's minibatch scan (speed only; 4-8 on a GPU)")
+    t.add_argument("--input-noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the normalized inputs while training, "
+                        "in data stds (not on the phase): robustness to estimation errors")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

@@ -58,12 +58,18 @@ class TrainConfig:
     eval_chunk: int = 4096
     unroll: int = 1  # lax.scan unroll of an epoch's minibatch loop: speed only (GPU)
     state_version: int = STATE_VERSION  # layout of the state it was trained on
+    # std of Gaussian noise added to the normalized inputs of each training minibatch
+    # (not to the phase, the last input, which comes from the clock), in units of the
+    # data's std: robustness to the estimator's and the sensors' errors. 0: none.
+    input_noise: float = 0.0
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
         for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk", "unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.input_noise >= 0:
+            raise ValueError(f"TrainConfig.input_noise must be >= 0, got {self.input_noise}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
             raise ValueError(f"need 0 < test_fraction < 1 and lr > 0, got "
                              f"{self.test_fraction}, {self.lr}")
@@ -196,10 +202,16 @@ def _compiled(static: TrainConfig):
         total = jax.lax.map(chunk, (data.x_test, data.y_test, data.mask)).sum()
         return total / (data.mask.sum() * data.y_test.shape[-1])
 
-    def step(data, state, idx):
+    def step(data, state, idx_key):
+        idx, key = idx_key
+        x = data.x_train[idx]
+        if static.input_noise > 0:
+            noise = static.input_noise * jax.random.normal(key, x.shape, x.dtype)
+            x = x + noise.at[:, -1].set(0.0)  # the phase is exact
+
         def loss_fn(params):
             pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
-                                  data.x_train[idx], train=True, mutable=["batch_stats"])
+                                  x, train=True, mutable=["batch_stats"])
             return jnp.mean(jnp.abs(pred - data.y_train[idx])), upd["batch_stats"]
         (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -209,7 +221,8 @@ def _compiled(static: TrainConfig):
         key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
         n, b = data.x_train.shape[0], static.batch_size
         batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
-        state, losses = jax.lax.scan(functools.partial(step, data), state, batches,
+        keys = jax.random.split(jax.random.fold_in(key, 1), n // b)  # input noise only
+        state, losses = jax.lax.scan(functools.partial(step, data), state, (batches, keys),
                                      unroll=static.unroll)
         return state, losses.mean(), test_loss(state, data)
 

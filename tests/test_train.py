@@ -199,6 +199,23 @@ def test_bad_inputs(data):
         T.train_many(TINY, data, seeds=(), verbose=False)
 
 
+def test_input_noise_spares_the_phase(data):
+    """With input noise of 3 data stds the state inputs carry almost nothing; a target
+    that is a function of the phase alone is still learnt, as the phase stays exact."""
+    d = dict(data)
+    ph = d["phase"][..., None]
+    d["pd_target"] = np.concatenate([np.sin(2 * np.pi * ph), np.cos(2 * np.pi * ph)] * 6,
+                                    -1).astype(np.float32)
+    noisy = T.train(replace(TINY, input_noise=3.0), d, verbose=False)
+    init, final = noisy.curves["init_test_loss"][0], noisy.curves["test_loss"][-1][0]
+    assert final < 0.3 * init, (init, final)
+    clean = T.train(replace(TINY, epochs=2), d, verbose=False)
+    noisy2 = T.train(replace(TINY, epochs=2, input_noise=0.5), d, verbose=False)
+    assert _max_diff(clean.variables, noisy2.variables) > 1e-3  # the noise is applied
+    with pytest.raises(ValueError, match="input_noise"):
+        T.TrainConfig(input_noise=-0.1)
+
+
 def test_split_groups_keeps_each_datasets_split(data):
     one = T.split_groups([20], 0.1, 3)
     for a, b in zip(one, T.split_rollouts(20, 0.1, 3)):
