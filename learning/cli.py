@@ -60,6 +60,14 @@ def train_epochs(path) -> int:
     return int(train.read_run(path).step or 0)
 
 
+def train_input_noise(path) -> float:
+    """TrainConfig.input_noise of the run directory `path` (recorded beside evaluation
+    rows)."""
+    from learning import train
+
+    return float(train.read_run(path).config.input_noise)
+
+
 def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:
     """{input name: Controller} from run directories (None: not evaluated)."""
     from learning.controllers import make_controller
@@ -185,8 +193,11 @@ def cmd_evaluate(a) -> None:
                command_v=cfg.velocity, git_commit=commit, state_version=STATE_VERSION)
     rows = [] if res["expert"] is None else [
         dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
-    trained = {role: train_epochs(p) for role, p in (("policy", a.policy),
-               ("estimator", a.estimator), ("end_to_end", a.end_to_end)) if p}
+    nets = [(role, p) for role, p in (("policy", a.policy), ("estimator", a.estimator),
+                                      ("end_to_end", a.end_to_end)) if p]
+    trained = {role: train_epochs(p) for role, p in nets}
+    run |= dict(networks={role: str(p) for role, p in nets},
+                train_input_noise={role: train_input_noise(p) for role, p in nets})
     rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name],
                   train_epochs=trained, **({"measured": c.measured} if c.kind == "estimator"
                                            else {})) for name, c in ctrls.items()]
