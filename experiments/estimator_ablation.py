@@ -34,6 +34,7 @@ GROUPS = {  # slices of SoloEnv.state_vector
 }
 # The groups the sensors do not measure (gyro: angular velocity; encoders: joints).
 UNMEASURED = ("height", "orientation", "lin_vel", "feet")
+RUNS = ("none", "all", *GROUPS, "unmeasured")  # every run, in table and plot order
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -45,7 +46,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--runs", nargs="*", default=["none", "all", *GROUPS, "unmeasured"],
+    p.add_argument("--runs", nargs="*", default=list(RUNS),
                    help="which of none, all, the groups and unmeasured (the groups no "
                         "sensor measures) to run")
     p.add_argument("--results-dir", default=None)
@@ -70,7 +71,7 @@ def closed_loop_error(log, recs, std, log_every: int) -> dict:
 
     truth, est = (np.asarray(r) for r in recs)  # (N, T, 43)
     failed = np.asarray(log.failed)  # (N, S) sticky, every log_every steps
-    n, t = truth.shape[:2]
+    t = truth.shape[1]
     first = np.where(failed.any(1), failed.argmax(1) * log_every, t)  # steps kept
     keep = np.arange(t)[None, :] < first[:, None]
     keep[:, 0] = False
@@ -80,23 +81,23 @@ def closed_loop_error(log, recs, std, log_every: int) -> dict:
     return group_errors(err, std)
 
 
-def test_split_error(est_res, data_dir) -> dict:
-    """The estimator's per-group error on the test rollouts of its own split."""
+def test_split_error(pred, config, data_dir) -> dict:
+    """The estimator's (networks.Predictor, TrainConfig) per-group error on the test
+    rollouts of its own split."""
     import jax
     import numpy as np
 
-    from learning import store, train
+    from learning import networks, store, train
 
     arrays, groups = store.load_aggregate([data_dir])
-    x, y = train.inputs_targets(est_res.config, arrays)
-    _, te = train.split_groups(groups, est_res.config.test_fraction, est_res.config.split_seed)
-    pred = est_res.predictor(0)
-    fn = jax.jit(lambda xb: pred(xb))
+    x, y = train.inputs_targets(config, arrays)
+    _, te = train.split_groups(groups, config.test_fraction, config.split_seed)
+    fn = jax.jit(networks.apply)
     xt, yt = x[te].reshape(-1, x.shape[-1]), y[te].reshape(-1, y.shape[-1])
     err = np.zeros(y.shape[-1])
     for i in range(0, len(xt), 8192):
-        err += np.abs(np.asarray(fn(xt[i:i + 8192])) - yt[i:i + 8192]).sum(0)
-    return group_errors(err / len(xt), est_res.out_norm.std)
+        err += np.abs(np.asarray(fn(pred, xt[i:i + 8192])) - yt[i:i + 8192]).sum(0)
+    return group_errors(err / len(xt), pred.out_norm.std)
 
 
 def plot(rows, path) -> None:
@@ -136,11 +137,10 @@ def replot(path, gait: str) -> None:
 
     from experiments import results_io
 
-    order = ["none", "all", *GROUPS, "unmeasured"]
     dev = results_io.device_name()
     rows = [r for r in json.loads(path.read_text())["rows"]
             if r["gait"] == gait and r.get("device") == dev]
-    rows.sort(key=lambda r: order.index(r["estimated"]))
+    rows.sort(key=lambda r: RUNS.index(r["estimated"]))
     plot(rows, path.with_suffix(".png"))
 
 
@@ -149,24 +149,23 @@ def main(argv=None) -> None:
     import jax
 
     from experiments import results_io
-    from learning import cli, train
+    from learning import cli
     from learning import evaluate as E
     from learning.controllers import make_controller, with_estimated
     from mjx_solo.env import SoloEnv
 
-    unknown = set(args.runs) - {"none", "all", "unmeasured", *GROUPS}
+    unknown = set(args.runs) - set(RUNS)
     if unknown:
-        raise SystemExit(f"error: unknown --runs {sorted(unknown)}; choose from none, all, "
-                         f"unmeasured, {', '.join(GROUPS)}")
+        raise SystemExit(f"error: unknown --runs {sorted(unknown)}; choose from "
+                         f"{', '.join(RUNS)}")
     env = SoloEnv()
     pol, pcfg = cli.load_network(args.policy, "policy")
-    est, _ = cli.load_network(args.estimator, "estimator")
-    est_res = train.load(args.estimator)
+    est, ecfg = cli.load_network(args.estimator, "estimator")
     base = make_controller(env, args.gait, "estimator", pcfg.action_space, policy=pol,
                            estimator=est)  # the network's own estimate (measured=False)
     test_err = {}
     if args.data:
-        test_err = {f"test_{k}": v for k, v in test_split_error(est_res, args.data).items()}
+        test_err = {f"test_{k}": v for k, v in test_split_error(est, ecfg, args.data).items()}
     cfg = E.EvalConfig(gait=args.gait, episodes=args.episodes, seconds=args.seconds,
                        seed=args.seed).resolved()
     ctrls = {}
@@ -182,7 +181,7 @@ def main(argv=None) -> None:
 
     t0 = time.time()
     res = E.evaluate(env, ctrls, cfg, with_expert=False, record=record)
-    std = est_res.out_norm.std
+    std = est.out_norm.std
     commit = results_io.meta()["git_commit"]
     rows = []
     print(f"{'estimated':>12} {'success':>8}  closed-loop error / std: "

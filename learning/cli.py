@@ -60,14 +60,6 @@ def train_epochs(path) -> int:
     return int(train.read_run(path).step or 0)
 
 
-def train_input_noise(path) -> float:
-    """TrainConfig.input_noise of the run directory `path` (recorded beside evaluation
-    rows)."""
-    from learning import train
-
-    return float(train.read_run(path).config.input_noise)
-
-
 def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:
     """{input name: Controller} from run directories (None: not evaluated)."""
     from learning.controllers import make_controller
@@ -171,7 +163,7 @@ def cmd_evaluate(a) -> None:
     from experiments.results_io import device_name, meta
     from learning import evaluate as E
     from learning import push as PU
-    from learning import timing
+    from learning import timing, train
     from learning.evaluate import EvalConfig, evaluate
     from mjx_solo.env import STATE_VERSION, SoloEnv
 
@@ -195,9 +187,10 @@ def cmd_evaluate(a) -> None:
         dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
     nets = [(role, p) for role, p in (("policy", a.policy), ("estimator", a.estimator),
                                       ("end_to_end", a.end_to_end)) if p]
-    trained = {role: train_epochs(p) for role, p in nets}
+    runs = {role: train.read_run(p) for role, p in nets}  # their latest checkpoints
+    trained = {role: int(r.step or 0) for role, r in runs.items()}
     run |= dict(networks={role: str(p) for role, p in nets},
-                train_input_noise={role: train_input_noise(p) for role, p in nets})
+                train_input_noise={role: float(r.config.input_noise) for role, r in runs.items()})
     rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name],
                   train_epochs=trained, **({"measured": c.measured} if c.kind == "estimator"
                                            else {})) for name, c in ctrls.items()]

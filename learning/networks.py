@@ -30,13 +30,13 @@ STATE_DIM, MEAS_DIM = 43, 30
 # The part of the state that the sensors measure directly: the base angular velocity
 # (gyro) and the joint positions and velocities (encoders), state[8:35] = meas[3:30].
 MEASURED_STATE, MEASURED_MEAS = slice(8, 35), slice(3, 30)
+POLICY_HIDDEN, ESTIMATOR_HIDDEN = (256, 256, 256), (256, 256)
 
 
 def with_measured(estimate, meas):
     """The estimate (..., 43) with its measured components replaced by the (noisy)
     measurement (..., 30): an estimator need not guess what a sensor reads."""
     return estimate.at[..., MEASURED_STATE].set(meas[..., MEASURED_MEAS])
-POLICY_HIDDEN, ESTIMATOR_HIDDEN = (256, 256, 256), (256, 256)
 
 
 class MLP(nn.Module):
