@@ -104,6 +104,11 @@ def parse(argv=None) -> argparse.Namespace:
                    help="train this many networks side by side in processes (a GPU: 5)")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
+    p.add_argument("--input-noise", type=float, default=0.0,
+                   help="Gaussian noise on the policies' normalized inputs while training, in "
+                        "data stds (learning.cli train --input-noise; not in the paper, whose "
+                        "training is 0): robustness to the estimator's errors. A work "
+                        "directory holds one value: use another --work for another")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -131,6 +136,9 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
+        self.input_noise = float(args.input_noise)
+        if not self.input_noise >= 0:
+            raise ValueError(f"--input-noise must be >= 0, got {args.input_noise}")
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -150,6 +158,11 @@ class Run:
             return json.loads(m.read_text())
         except json.JSONDecodeError:
             return None  # a damaged marker: redo the stage
+
+    def noise(self, network: str) -> float:
+        """Training input noise of a network: the policies get --input-noise (the
+        estimator and the end-to-end network learn from the measurements, as in the paper)."""
+        return self.input_noise if network == "policy" else 0.0
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -195,7 +208,8 @@ def stage_train(run: Run, gait: str) -> dict:
     out, times = {}, []
     for name, network, space in NETWORKS:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
-                                batch_size=s.batch_size, seed=run.seed, unroll=s.unroll)
+                                batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
+                                input_noise=run.noise(network))
         log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -216,7 +230,7 @@ def stage_train(run: Run, gait: str) -> dict:
     total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
-                wall_this_call=time.perf_counter() - t_stage)
+                input_noise=run.input_noise, wall_this_call=time.perf_counter() - t_stage)
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -297,7 +311,8 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
             cmd = [sys.executable, "-m", "learning.cli", "train", "--data", str(data_dir),
                    "--network", network, "--action-space", space, "--epochs", str(s.epochs),
                    "--batch-size", str(s.batch_size), "--seeds", str(run.seed),
-                   "--unroll", str(s.unroll), "--out", str(nets / name)]
+                   "--unroll", str(s.unroll), "--input-noise", str(run.noise(network)),
+                   "--out", str(nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
                                               env=env, preexec_fn=_die_with_parent), f)
@@ -377,6 +392,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
                  seconds=cfg.seconds, **res["expert"])]
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
+                  train_input_noise=run.input_noise if i != "end_to_end" else 0.0,
                   **res[f"{a}/{i}"]) for (a, i) in ctrls]
     # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
     traces = {}
@@ -601,6 +617,11 @@ def main(argv=None) -> None:
         f"stages {args.stages}, device {dev}, work {run.work}")
     t_all = time.perf_counter()
     for g in run.gaits:
+        trained = run.done(g, "train")  # the later stages use its networks
+        if trained is not None and float(trained.get("input_noise", 0.0)) != run.input_noise:
+            raise SystemExit(f"{run.gait_dir(g)} holds networks trained with --input-noise "
+                             f"{trained.get('input_noise', 0.0)}, not {run.input_noise}: pass "
+                             f"that value, or another --work for a new training")
         for stage in STAGES:
             if stage not in args.stages:
                 continue

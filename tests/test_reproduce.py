@@ -28,3 +28,20 @@ def test_report_dagger_section_reads_the_reproductions_run_only():
     assert any("DAgger 38% against the control's 7% (DAgger ahead)" in ln for ln in lines)
     assert report.dagger_section(rows[-1:], ["jump"]) == []  # another run's rows only
     assert report.dagger_section(rows, ["trot"]) == []
+
+
+def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_path):
+    import json
+
+    import pytest
+
+    run = reproduce.Run(reproduce.parse(["--quick", "--input-noise", "0.6"]))
+    assert [run.noise(net) for _, net, _ in reproduce.NETWORKS] == [0.6, 0.6, 0.6, 0.0, 0.0]
+    with pytest.raises(ValueError, match="input-noise"):
+        reproduce.Run(reproduce.parse(["--quick", "--input-noise", "-1"]))
+    # networks of another noise in the work directory: refused before any stage runs
+    (tmp_path / "trot").mkdir()
+    (tmp_path / "trot" / "train.json").write_text(json.dumps({"input_noise": 0.0}))
+    with pytest.raises(SystemExit, match="trained with --input-noise 0.0, not 0.6"):
+        reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
+                        "--input-noise", "0.6", "--stages", "evaluate"])
