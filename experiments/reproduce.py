@@ -392,7 +392,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
                  seconds=cfg.seconds, **res["expert"])]
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
-                  train_input_noise=run.input_noise if i != "end_to_end" else 0.0,
+                  train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy"),
                   **res[f"{a}/{i}"]) for (a, i) in ctrls]
     # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
     traces = {}

@@ -1,4 +1,9 @@
-"""experiments.reproduce's stage selection and the report's DAgger section (no runs)."""
+"""experiments.reproduce's stage selection, its --input-noise, and the report's DAgger section
+(no runs)."""
+
+import json
+
+import pytest
 
 from experiments import report, reproduce
 
@@ -31,10 +36,6 @@ def test_report_dagger_section_reads_the_reproductions_run_only():
 
 
 def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_path):
-    import json
-
-    import pytest
-
     run = reproduce.Run(reproduce.parse(["--quick", "--input-noise", "0.6"]))
     assert [run.noise(net) for _, net, _ in reproduce.NETWORKS] == [0.6, 0.6, 0.6, 0.0, 0.0]
     with pytest.raises(ValueError, match="input-noise"):
