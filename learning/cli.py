@@ -140,7 +140,8 @@ def cmd_train(a) -> None:
     except (FileNotFoundError, ValueError) as e:
         _fail(f"--data {' '.join(a.data)}: {e}")
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
-              batch_size=a.batch_size, n_hist=a.n_hist, seed=a.seeds[0], unroll=a.unroll,
+              batch_size=a.batch_size, n_hist=a.n_hist, hist_pool=a.hist_pool,
+              seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
@@ -247,7 +248,11 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int, default=500)
     t.add_argument("--batch-size", type=int, default=64)
     t.add_argument("--lr", type=float, default=1e-3)
-    t.add_argument("--n-hist", type=int, default=10)
+    t.add_argument("--n-hist", type=int, default=10,
+                   help="estimator / end_to_end: measurement blocks in the history input")
+    t.add_argument("--hist-pool", type=int, default=1,
+                   help="1 ms steps averaged into each block: the history spans "
+                        "n-hist x hist-pool ms at the input width of n-hist")
     t.add_argument("--seeds", type=int, nargs="+", default=[0])
     t.add_argument("--unroll", type=int, default=1,
                    help="unroll of the epoch's minibatch scan (speed only; 4-8 on a GPU)")

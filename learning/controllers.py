@@ -2,7 +2,8 @@
 
 Notation (one robot; the rollout vmaps over B episodes and shards them over devices):
     ns = 43 state (SoloEnv.state_vector), nm = 30 measurement [acc, gyro, q_j, v_j],
-    H = n_hist measurement steps, na the action width (actions.action_dim),
+    H = n_hist measurement blocks of Q = hist_pool 1 ms steps each (their mean),
+    na the action width (actions.action_dim),
     phase () = mod(t, T) / T with T the gait's period and t the episode clock.
 A controller is a pytree (network weights are leaves, the rest static) with
     init(env_state, phase) -> carry
@@ -14,9 +15,9 @@ and kinds
                  with measured=True state_hat takes the angular velocity and joints
                  from the gyro and encoders (networks.with_measured)
     "end_to_end" end_to_end([hist, phase]) (4.3)
-hist (H nm,) is the closed-loop measurement history (networks.init_history at the
-first step, networks.push_history after), the same as networks.measurement_history
-of the recorded measurements. The action becomes a torque by actions.action_to_torque
+hist (H Q nm,) is the closed-loop raw measurement buffer (networks.init_history at the
+first step, networks.push_history after); the networks get its networks.history_features
+(H nm,), the same as networks.measurement_history of the recorded measurements. The action becomes a torque by actions.action_to_torque
 with the joint positions and velocities the controller sees (ground truth for
 "state", the noisy encoders meas[6:30] otherwise), clipped to env.torque_limit.
 
@@ -46,7 +47,7 @@ KINDS = ("zero", "state", "estimator", "end_to_end")
 
 @struct.dataclass
 class Controller:
-    """Static: env, kind, period, action space, n_hist (compiled in). Values (pytree
+    """Static: env, kind, period, action space, n_hist, hist_pool (compiled in). Values (pytree
     leaves, changing them does not recompile): gains and the networks' weights.
     Build with make_controller."""
 
@@ -55,6 +56,7 @@ class Controller:
     period: float = struct.field(pytree_node=False)  # gait period T [s]
     action_space: str = struct.field(pytree_node=False, default="torque")
     n_hist: int = struct.field(pytree_node=False, default=1)
+    hist_pool: int = struct.field(pytree_node=False, default=1)
     gains: jax.Array | None = None  # (4,) [kp, kd] of eq. 4 (pd), [kp, kd] of eq. 3
     policy: Predictor | None = None
     estimator: Predictor | None = None
@@ -68,9 +70,10 @@ class Controller:
     measured: bool = struct.field(pytree_node=False, default=False)
 
     def init(self, env_state, phase):
-        """Carry before the first step: {"hist" (H nm,), "first" (), "estimate" (ns,)}."""
+        """Carry before the first step: {"hist" (H Q nm,), "first" (), "estimate" (ns,)}."""
         del env_state, phase
-        return dict(hist=jnp.zeros(self.n_hist * MEAS_DIM), first=jnp.array(True),
+        return dict(hist=jnp.zeros(self.n_hist * self.hist_pool * MEAS_DIM),
+                    first=jnp.array(True),
                     estimate=jnp.zeros(STATE_DIM))
 
     def act(self, carry, env_state, meas, phase):
@@ -88,9 +91,11 @@ class Controller:
         if self.kind == "state":
             a = networks.apply(self.policy, jnp.concatenate([state, ph]))
         else:
-            hist = jnp.where(carry["first"], networks.init_history(meas, self.n_hist),
+            hist = jnp.where(carry["first"],
+                             networks.init_history(meas, self.n_hist, self.hist_pool),
                              networks.push_history(carry["hist"], meas))
-            x = jnp.concatenate([hist, ph])
+            x = jnp.concatenate([networks.history_features(hist, self.n_hist,
+                                                           self.hist_pool), ph])
             if self.kind == "estimator":
                 est = networks.apply(self.estimator, x)
                 if self.measured:
@@ -180,8 +185,8 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
     if kind not in KINDS:
         raise ValueError(f"unknown controller kind {kind!r}; valid ones are {list(KINDS)}")
     na = actions.action_dim(action_space)
-    c = Controller(env, kind, g.period, action_space, 1,
-                   jnp.array([pd_gains.kp, pd_gains.kd, g.kp, g.kd], jnp.float32))
+    c = Controller(env, kind, g.period, action_space,
+                   gains=jnp.array([pd_gains.kp, pd_gains.kd, g.kp, g.kd], jnp.float32))
     if kind in ("state", "estimator"):
         if policy is None:
             raise ValueError(f"the {kind!r} controller needs a policy network")
@@ -192,14 +197,15 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
             raise ValueError("the 'estimator' controller needs an estimator network")
         h = n_hist_of(estimator, "estimator")
         _check("estimator", estimator, h * MEAS_DIM + 1, STATE_DIM, "a state estimator")
-        c = c.replace(estimator=estimator, n_hist=h, measured=bool(measured))
+        c = c.replace(estimator=estimator, n_hist=h, hist_pool=estimator.hist_pool,
+                      measured=bool(measured))
     if kind == "end_to_end":
         if end_to_end is None:
             raise ValueError("the 'end_to_end' controller needs an end_to_end network")
         h = n_hist_of(end_to_end, "end_to_end")
         _check("end_to_end", end_to_end, h * MEAS_DIM + 1, na,
                f"a {action_space} end-to-end network")
-        c = c.replace(end_to_end=end_to_end, n_hist=h)
+        c = c.replace(end_to_end=end_to_end, n_hist=h, hist_pool=end_to_end.hist_pool)
     return c
 
 

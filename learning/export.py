@@ -65,7 +65,7 @@ def from_controller(ctrl) -> dict:
         raise ValueError(f"only proprioceptive controllers ('estimator', 'end_to_end') can "
                          f"be exported, got kind {ctrl.kind!r} (it reads the simulator's state)")
     out = dict(kind=ctrl.kind, action_space=ctrl.action_space, n_hist=int(ctrl.n_hist),
-               measured=bool(ctrl.measured),
+               hist_pool=int(ctrl.hist_pool), measured=bool(ctrl.measured),
                period=float(ctrl.period), gains=np.asarray(ctrl.gains, np.float32).tolist(),
                torque_limit=float(ctrl.env.torque_limit))
     if ctrl.kind == "estimator":
@@ -131,6 +131,7 @@ class NumpyController:
     def __init__(self, header: dict, stages):
         self.kind, self.space = header["kind"], header["action_space"]
         self.n_hist = int(header["n_hist"])
+        self.pool = int(header.get("hist_pool", 1))  # files from before: 1
         self.measured = bool(header.get("measured", False))  # files from before: False
         self.period = float(header["period"])
         self.kp, self.kd, self.kp_track, self.kd_track = (float(g) for g in header["gains"])
@@ -139,6 +140,9 @@ class NumpyController:
                         for w, b in st] for st in stages]
         # inputs of the two stages: [history, phase] and [first stage's output, phase]
         self._x0 = np.zeros(self.n_hist * MEAS_DIM + 1, np.float32)
+        # the raw measurements of the last n_hist * pool steps, oldest first
+        self._raw = np.zeros((self.n_hist * self.pool, MEAS_DIM), np.float32)
+        self._blocks = self._x0[:-1].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
         self._x1 = np.zeros(self.stages[1][0][0].shape[0], np.float32)
         self._bufs = [[np.zeros(w.shape[1], np.float32) for w, _ in st] for st in self.stages]
         self._tau = np.zeros(12, np.float32)
@@ -165,14 +169,18 @@ class NumpyController:
         meas = np.asarray(meas, np.float32)
         if meas.shape != (MEAS_DIM,) or not np.isfinite(meas).all():
             raise ValueError(f"meas must be a finite ({MEAS_DIM},) array, got {meas.shape}")
-        x0, x1, h = self._x0, self._x1, self.n_hist * MEAS_DIM
+        x0, x1, raw = self._x0, self._x1, self._raw
         if self._first:
-            x0[:h] = np.tile(meas, self.n_hist)
+            raw[:] = meas
             self._first = False
         else:
-            x0[:h - MEAS_DIM] = x0[MEAS_DIM:h]
-            x0[h - MEAS_DIM:h] = meas
-        x0[h] = x1[-1] = phase
+            raw[:-1] = raw[1:]
+            raw[-1] = meas
+        if self.pool == 1:
+            self._blocks[:] = raw
+        else:
+            np.mean(raw.reshape(self.n_hist, self.pool, MEAS_DIM), axis=1, out=self._blocks)
+        x0[-1] = x1[-1] = phase
         first = self._chain(self.stages[0], self._bufs[0], x0)
         if self.kind == "estimator" and self.measured:
             first[MEASURED_STATE] = meas[MEASURED_MEAS]

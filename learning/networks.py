@@ -3,7 +3,8 @@
 Notation:
     ns = 43      state (schema "state", section 3.3); the phase () is a separate input
     nm = 30      measurement per 1 ms step [acc, gyro, q_joints, v_joints]
-    H  = n_hist  measurement steps stacked (default 10, i.e. the last 10 ms)
+    H  = n_hist  measurement blocks stacked (default 10, i.e. the last 10 ms)
+    Q  = pool    1 ms steps averaged into each block (default 1): the history spans H Q ms
     na           action width (actions.action_dim: 12 torque / pd, 36 structured)
     policy     : [state, phase] (ns + 1 = 44)        -> 3 x 256 -> action (na)
     estimator  : [meas history, phase] (H nm + 1)    -> 2 x 256 -> state (ns)
@@ -105,33 +106,63 @@ def num_params(net: nn.Module, in_dim: int) -> int:
     return int(sum(np.prod(a.shape) for a in jax.tree.leaves(shapes["params"])))
 
 
-def measurement_history(meas, n_hist: int):
-    """Stack the last n_hist measurements of every step, within each rollout.
+def _check_history(n_hist: int, pool: int) -> None:
+    if n_hist < 1 or pool < 1:
+        raise ValueError(f"n_hist and pool must be >= 1, got {n_hist}, {pool}")
 
-    meas: (K, T, nm) -> (K, T, n_hist * nm); block j (of nm entries) at step t is the
-    measurement of step max(t - (n_hist - 1 - j), 0): oldest first, the current step
-    last, the first steps padded by repeating step 0. Works on numpy or jax arrays."""
+
+def measurement_history(meas, n_hist: int, pool: int = 1):
+    """Stack the last n_hist blocks of pool measurements of every step, within each rollout.
+
+    meas: (K, T, nm) -> (K, T, n_hist * nm); block j (of nm entries) at step t is the mean
+    of the measurements of steps t - pool (n_hist - j) + 1 ... t - pool (n_hist - 1 - j)
+    (pool 1: the measurement of step t - (n_hist - 1 - j)): oldest first, the current
+    step in the last, the steps before 0 padded by repeating step 0. Averaging before
+    decimating keeps a long history (e.g. a gait cycle) at the width of a short one
+    without aliasing the accelerometer's impacts: a block's mean acceleration is the
+    velocity change over it. Works on numpy or jax arrays (pool > 1: numpy sums in
+    float64)."""
     if meas.ndim != 3:
         raise ValueError(f"meas must be (K, T, nm), got {meas.shape}")
-    if n_hist < 1:
-        raise ValueError(f"n_hist must be >= 1, got {n_hist}")
+    _check_history(n_hist, pool)
     xp = jnp if isinstance(meas, jax.Array) else np
-    t = meas.shape[1]
-    idx = np.maximum(np.arange(t)[:, None] - np.arange(n_hist - 1, -1, -1)[None, :], 0)
-    out = meas[:, idx.reshape(-1), :]  # (K, T * n_hist, nm)
-    return xp.reshape(out, (meas.shape[0], t, n_hist * meas.shape[2]))
+    k, t, nm = meas.shape
+    ends = np.arange(t)[:, None] - pool * np.arange(n_hist - 1, -1, -1)[None, :]  # (T, H)
+    if pool == 1:
+        out = meas[:, np.maximum(ends, 0).reshape(-1), :]  # (K, T * H, nm)
+        return xp.reshape(out, (k, t, n_hist * nm))
+    # sums over windows (end - pool, end] of the padded sequence, from cumulative sums:
+    # c[i] = sum of padded steps before padded index i, padded index = step + pad
+    pad = pool * n_hist - 1
+    acc = np.float64 if xp is np else jnp.float32
+    c = xp.cumsum(xp.concatenate([xp.zeros((k, 1, nm), acc),
+                                  xp.repeat(meas[:, :1].astype(acc), pad, 1),
+                                  meas.astype(acc)], 1), 1)
+    hi = (ends + pad + 1).reshape(-1)
+    out = (c[:, hi, :] - c[:, hi - pool, :]) / pool
+    return xp.reshape(out, (k, t, n_hist * nm)).astype(meas.dtype)
 
 
-def init_history(meas0, n_hist: int):
-    """Closed-loop history at the first step: (nm,) -> (n_hist * nm,), step 0 repeated
-    (as measurement_history pads)."""
-    return jnp.tile(meas0, n_hist)
+def init_history(meas0, n_hist: int, pool: int = 1):
+    """Closed-loop raw buffer at the first step: (nm,) -> (n_hist * pool * nm,), step 0
+    repeated (as measurement_history pads)."""
+    _check_history(n_hist, pool)
+    return jnp.tile(meas0, n_hist * pool)
 
 
 def push_history(hist, meas):
-    """Closed-loop update: drop the oldest block and append meas.
-    hist (n_hist * nm,), meas (nm,) -> (n_hist * nm,)."""
+    """Closed-loop update of the raw buffer: drop the oldest step and append meas.
+    hist (L * nm,), meas (nm,) -> (L * nm,)."""
     return jnp.concatenate([hist[meas.shape[-1]:], meas])
+
+
+def history_features(hist, n_hist: int, pool: int = 1):
+    """The network's history input from the closed-loop raw buffer: (n_hist * pool * nm,)
+    -> (n_hist * nm,), the mean of each block of pool steps (pool 1: the buffer itself),
+    equal to measurement_history's row of the same step."""
+    if pool == 1:
+        return hist
+    return jnp.mean(jnp.reshape(hist, (n_hist, pool, -1)), axis=1).reshape(-1)
 
 
 @struct.dataclass
@@ -147,6 +178,9 @@ class Predictor:
     variables: dict
     in_norm: Normalizer
     out_norm: Normalizer
+    # estimator / end_to_end: steps averaged into each block of the history input
+    # (measurement_history's pool; what the input width does not tell)
+    hist_pool: int = struct.field(pytree_node=False, default=1)
 
     def __call__(self, x):
         z = self.net.apply(self.variables, self.in_norm.apply(x), train=False)

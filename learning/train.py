@@ -52,6 +52,9 @@ class TrainConfig:
     split_seed: int = 0
     test_fraction: float = 0.1
     n_hist: int = 10
+    # estimator / end_to_end: 1 ms steps averaged into each of the n_hist history blocks
+    # (networks.measurement_history): the history spans n_hist * hist_pool ms
+    hist_pool: int = 1
     policy_hidden: tuple[int, ...] = networks.POLICY_HIDDEN
     estimator_hidden: tuple[int, ...] = networks.ESTIMATOR_HIDDEN
     checkpoint_every: int = 10
@@ -65,6 +68,9 @@ class TrainConfig:
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
+        if self.hist_pool < 1 or (self.network == "policy" and self.hist_pool != 1):
+            raise ValueError(f"TrainConfig.hist_pool must be >= 1, and 1 for a policy (its "
+                             f"input is the state, not a history), got {self.hist_pool}")
         for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk", "unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -125,7 +131,8 @@ def inputs_targets(config: TrainConfig, arrays: dict):
     if config.network == "policy":
         x = np.concatenate([arrays["state"], phase], -1)
     else:
-        x = np.concatenate([networks.measurement_history(arrays["meas"], config.n_hist),
+        x = np.concatenate([networks.measurement_history(arrays["meas"], config.n_hist,
+                                                         config.hist_pool),
                             phase], -1)
     y = arrays["state"] if config.network == "estimator" else \
         actions.targets(arrays, config.action_space)
@@ -251,7 +258,7 @@ class TrainResult:
         """Eval-mode network of the i-th seed in raw units (networks.Predictor)."""
         v = jax.tree.map(lambda a: a[i], self.variables)
         return networks.Predictor(self.config.network_module()[0], v, self.in_norm,
-                                  self.out_norm)
+                                  self.out_norm, hist_pool=self.config.hist_pool)
 
 
 # ------------------------------------------------------------------ checkpoints

@@ -12,7 +12,7 @@ from learning.normalize import Normalizer
 H = 3
 
 
-def predictor(name, space, seed):
+def predictor(name, space, seed, pool=1):
     """A small network with non-trivial BatchNorm statistics and normalizers."""
     net, d_in, d_out = networks.make_network(name, space, H, policy_hidden=(16, 16),
                                              estimator_hidden=(16,))
@@ -30,26 +30,29 @@ def predictor(name, space, seed):
     v = jax.tree_util.tree_map_with_path(noisy, v)
     norm = lambda d: Normalizer(jnp.asarray(rng.normal(0, 1, d), jnp.float32),  # noqa: E731
                                 jnp.asarray(rng.uniform(0.5, 2, d), jnp.float32))
-    return networks.Predictor(net, v, norm(d_in), norm(d_out))
+    return networks.Predictor(net, v, norm(d_in), norm(d_out), hist_pool=pool)
 
 
-@pytest.mark.parametrize("kind,space,measured", [
-    ("estimator", "pd", True), ("estimator", "pd", False), ("estimator", "structured", True),
-    ("end_to_end", "torque", True)])
-def test_numpy_export_equals_the_controller(env, kind, space, measured, tmp_path):
+@pytest.mark.parametrize("kind,space,measured,pool", [
+    ("estimator", "pd", True, 1), ("estimator", "pd", False, 1),
+    ("estimator", "structured", True, 1), ("end_to_end", "torque", True, 1),
+    ("estimator", "pd", False, 4), ("end_to_end", "pd", True, 2)])
+def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tmp_path):
     if kind == "estimator":
         ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
-                                 estimator=predictor("estimator", space, 1), measured=measured)
+                                 estimator=predictor("estimator", space, 1, pool),
+                                 measured=measured)
     else:
         ctrl = C.make_controller(env, "trot", kind, space,
-                                 end_to_end=predictor("end_to_end", space, 2))
+                                 end_to_end=predictor("end_to_end", space, 2, pool))
+    assert ctrl.hist_pool == pool
     path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
     pol = export.load(path)
     step = jax.jit(lambda c, m, p: ctrl.act_core(c, jnp.zeros(43), m, p, jnp.zeros(12),
                                                  jnp.zeros(12)))
     carry = ctrl.init(None, 0.0)
     rng = np.random.default_rng(3)
-    for i in range(5):  # the first step fills the history, later ones slide it
+    for i in range(H * pool + 4):  # the first step fills the history, later ones slide it
         meas = rng.normal(0, 1, 30).astype(np.float32)
         phase = np.float32(0.1 * i)
         want, carry = step(carry, jnp.asarray(meas), phase)

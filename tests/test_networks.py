@@ -110,6 +110,30 @@ def test_measurement_history():
         np.testing.assert_array_equal(hist, out[1, s])
 
 
+def test_pooled_measurement_history():
+    k, t, h, q = 2, 13, 3, 4
+    rng = np.random.default_rng(0)
+    meas = rng.normal(0, 1, (k, t, 30)).astype(np.float32)
+    out = N.measurement_history(meas, h, q)
+    assert out.shape == (k, t, h * 30)
+    blocks = out.reshape(k, t, h, 30)
+    for r in range(k):
+        for s in range(t):
+            for j in range(h):
+                steps = [max(i, 0) for i in range(s - q * (h - j) + 1, s - q * (h - 1 - j) + 1)]
+                np.testing.assert_allclose(blocks[r, s, j], meas[r, steps].mean(0), atol=1e-6)
+    np.testing.assert_allclose(N.measurement_history(jnp.asarray(meas), h, q), out, atol=1e-5)
+    # the closed-loop raw buffer's features give the same rows
+    hist = N.init_history(jnp.asarray(meas[1, 0]), h, q)
+    assert hist.shape == (h * q * 30,)
+    np.testing.assert_allclose(N.history_features(hist, h, q), out[1, 0], atol=1e-6)
+    for s in range(1, t):
+        hist = N.push_history(hist, jnp.asarray(meas[1, s]))
+        np.testing.assert_allclose(N.history_features(hist, h, q), out[1, s], atol=1e-6)
+    with pytest.raises(ValueError, match="pool must be >= 1"):
+        N.measurement_history(meas, h, 0)
+
+
 def test_bad_names():
     with pytest.raises(ValueError, match=r"unknown network 'critic'.*end_to_end"):
         N.make_network("critic")

@@ -179,6 +179,14 @@ def test_estimator_and_end_to_end(data):
         r = T.train(cfg, data, verbose=False)
         assert np.isfinite(r.curves["test_loss"][0]).all()
         assert r.predictor()(x[0, 0]).shape == (d_out,)
+    # a pooled history: same width, the predictor knows its pool (the controller needs it)
+    cfg = replace(TINY, network="estimator", hist_pool=5, epochs=1)
+    x, _ = T.inputs_targets(cfg, data)
+    assert x.shape == (20, 50, 3 * 30 + 1)
+    np.testing.assert_allclose(x[:, 20, -31:-1], data["meas"][:, 16:21].mean(1), atol=1e-5)
+    r = T.train(cfg, data, verbose=False)
+    assert r.predictor().hist_pool == 5
+    assert T.TrainConfig.from_json(cfg.to_json()).hist_pool == 5
 
 
 def test_bad_inputs(data):
@@ -188,6 +196,10 @@ def test_bad_inputs(data):
         T.TrainConfig(action_space="velocity")
     with pytest.raises(ValueError, match="batch_size"):
         T.TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="hist_pool must be >= 1, and 1 for a policy"):
+        T.TrainConfig(network="policy", hist_pool=4)
+    with pytest.raises(ValueError, match="hist_pool"):
+        T.TrainConfig(network="estimator", hist_pool=0)
     bad = dict(data, meas=data["meas"][..., :20])
     with pytest.raises(ValueError, match="'meas' has shape"):
         T.train(TINY, bad, verbose=False)
