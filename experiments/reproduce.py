@@ -43,6 +43,9 @@ STAGES = ("collect", "train", "evaluate", "push", "timing", "dagger")
 NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy", "structured"),
             ("policy_pd", "policy", "pd"), ("estimator", "estimator", "pd"),
             ("end_to_end", "end_to_end", "pd"))
+# learning.train.TrainConfig's defaults of the options a train marker records (a marker
+# from before an option existed was trained with its default)
+TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1)
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,12 @@ def parse(argv=None) -> argparse.Namespace:
                         "data stds (learning.cli train --input-noise; not in the paper, whose "
                         "training is 0): robustness to the estimator's errors. A work "
                         "directory holds one value: use another --work for another")
+    p.add_argument("--n-hist", type=int, default=10,
+                   help="measurement blocks in the estimator's and the end-to-end network's "
+                        "history input (the paper: 10)")
+    p.add_argument("--hist-pool", type=int, default=1,
+                   help="1 ms steps averaged into each block (the paper: 1, i.e. the last "
+                        "10 ms; 10 with --n-hist 20: 200 ms, learning.networks)")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -139,6 +148,10 @@ class Run:
         self.input_noise = float(args.input_noise)
         if not self.input_noise >= 0:
             raise ValueError(f"--input-noise must be >= 0, got {args.input_noise}")
+        self.n_hist, self.hist_pool = int(args.n_hist), int(args.hist_pool)
+        if self.n_hist < 1 or self.hist_pool < 1:
+            raise ValueError(f"--n-hist and --hist-pool must be >= 1, got {args.n_hist}, "
+                             f"{args.hist_pool}")
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -163,6 +176,16 @@ class Run:
         """Training input noise of a network: the policies get --input-noise (the
         estimator and the end-to-end network learn from the measurements, as in the paper)."""
         return self.input_noise if network == "policy" else 0.0
+
+    def history(self, network: str) -> dict:
+        """TrainConfig's n_hist, hist_pool of a network (the policies read the state)."""
+        if network == "policy":
+            return dict(n_hist=TRAIN_DEFAULTS["n_hist"], hist_pool=1)
+        return dict(n_hist=self.n_hist, hist_pool=self.hist_pool)
+
+    def training(self) -> dict:
+        """What a work directory's networks were trained with (the train marker)."""
+        return dict(input_noise=self.input_noise, n_hist=self.n_hist, hist_pool=self.hist_pool)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -209,7 +232,7 @@ def stage_train(run: Run, gait: str) -> dict:
     for name, network, space in NETWORKS:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
-                                input_noise=run.noise(network))
+                                input_noise=run.noise(network), **run.history(network))
         log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -230,7 +253,7 @@ def stage_train(run: Run, gait: str) -> dict:
     total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
-                input_noise=run.input_noise, wall_this_call=time.perf_counter() - t_stage)
+                **run.training(), wall_this_call=time.perf_counter() - t_stage)
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -312,6 +335,8 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
                    "--network", network, "--action-space", space, "--epochs", str(s.epochs),
                    "--batch-size", str(s.batch_size), "--seeds", str(run.seed),
                    "--unroll", str(s.unroll), "--input-noise", str(run.noise(network)),
+                   "--n-hist", str(run.history(network)["n_hist"]),
+                   "--hist-pool", str(run.history(network)["hist_pool"]),
                    "--out", str(nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
@@ -379,6 +404,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     import numpy as np
 
     from experiments.results_io import device_name
+    from learning.cli import history_fields
     from learning.evaluate import evaluate
     from mjx_solo.env import SoloEnv
 
@@ -393,7 +419,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
                  seconds=cfg.seconds, **res["expert"])]
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
                   train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy"),
-                  **res[f"{a}/{i}"]) for (a, i) in ctrls]
+                  **res[f"{a}/{i}"], **history_fields(c)) for (a, i), c in ctrls.items()]
     # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
     traces = {}
     for name, lg in res["logs"].items():
@@ -618,10 +644,13 @@ def main(argv=None) -> None:
     t_all = time.perf_counter()
     for g in run.gaits:
         trained = run.done(g, "train")  # the later stages use its networks
-        if trained is not None and float(trained.get("input_noise", 0.0)) != run.input_noise:
-            raise SystemExit(f"{run.gait_dir(g)} holds networks trained with --input-noise "
-                             f"{trained.get('input_noise', 0.0)}, not {run.input_noise}: pass "
-                             f"that value, or another --work for a new training")
+        for key, want in run.training().items() if trained is not None else ():
+            had = type(want)(trained.get(key, TRAIN_DEFAULTS[key]))  # markers from before
+            if had != want:
+                flag = "--" + key.replace("_", "-")
+                raise SystemExit(f"{run.gait_dir(g)} holds networks trained with {flag} "
+                                 f"{had}, not {want}: pass that value, or another --work "
+                                 f"for a new training")
         for stage in STAGES:
             if stage not in args.stages:
                 continue

@@ -86,6 +86,15 @@ def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=No
     return out
 
 
+def history_fields(c) -> dict:
+    """Evaluation-row fields of a controller on measurements: its history (n_hist blocks
+    of hist_pool ms) and, for the estimator, whether the sensors' components are its own."""
+    if c.kind not in ("estimator", "end_to_end"):
+        return {}
+    return dict(n_hist=int(c.n_hist), hist_pool=int(c.hist_pool),
+                **({"measured": c.measured} if c.kind == "estimator" else {}))
+
+
 def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None,
                drop_others: bool = False):
     """write_results, keeping this device's earlier rows whose key differs (drop_others:
@@ -193,8 +202,7 @@ def cmd_evaluate(a) -> None:
     run |= dict(networks={role: str(p) for role, p in nets},
                 train_input_noise={role: float(r.config.input_noise) for role, r in runs.items()})
     rows += [dict(gait=a.gait, action_space=c.action_space, input=name, **run, **res[name],
-                  train_epochs=trained, **({"measured": c.measured} if c.kind == "estimator"
-                                           else {})) for name, c in ctrls.items()]
+                  train_epochs=trained, **history_fields(c)) for name, c in ctrls.items()]
     push_rows, time_rows = [], []
     if a.push:
         pcfg = PU.PushConfig(episodes=a.push_episodes, iters=a.push_iters)

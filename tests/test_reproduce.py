@@ -46,3 +46,22 @@ def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_
     with pytest.raises(SystemExit, match="trained with --input-noise 0.0, not 0.6"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--input-noise", "0.6", "--stages", "evaluate"])
+
+
+def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_own(tmp_path):
+    from learning.train import TrainConfig
+
+    assert {k: getattr(TrainConfig(), k) for k in reproduce.TRAIN_DEFAULTS} == \
+        reproduce.TRAIN_DEFAULTS
+    run = reproduce.Run(reproduce.parse(["--quick", "--n-hist", "20", "--hist-pool", "10"]))
+    assert [run.history(net) for _, net, _ in reproduce.NETWORKS] == \
+        [dict(n_hist=10, hist_pool=1)] * 3 + [dict(n_hist=20, hist_pool=10)] * 2
+    for _, net, space in reproduce.NETWORKS:  # every network's options are valid
+        TrainConfig(network=net, action_space=space, **run.history(net))
+    with pytest.raises(ValueError, match="hist-pool must be >= 1"):
+        reproduce.Run(reproduce.parse(["--quick", "--hist-pool", "0"]))
+    (tmp_path / "trot").mkdir()
+    (tmp_path / "trot" / "train.json").write_text(json.dumps({"input_noise": 0.0}))
+    with pytest.raises(SystemExit, match="trained with --n-hist 10, not 20"):
+        reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
+                        "--n-hist", "20", "--hist-pool", "10", "--stages", "evaluate"])
