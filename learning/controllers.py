@@ -17,9 +17,10 @@ and kinds
     "end_to_end" end_to_end([hist, phase]) (4.3)
 hist (H Q nm,) is the closed-loop raw measurement buffer (networks.init_history at the
 first step, networks.push_history after); the networks get its networks.history_features
-(H nm,), the same as networks.measurement_history of the recorded measurements. The action becomes a torque by actions.action_to_torque
-with the joint positions and velocities the controller sees (ground truth for
-"state", the noisy encoders meas[6:30] otherwise), clipped to env.torque_limit.
+(H nm,), the same as networks.measurement_history of the recorded measurements.
+The action becomes a torque by actions.action_to_torque with the joint positions and
+velocities the controller sees (ground truth for "state", the noisy encoders meas[6:30]
+otherwise), clipped to env.torque_limit.
 
 Each 1 ms step (the dataset's order, learning.collect): measure (noise key advances),
 phase from the clock, act, env.step, failure (sticky, also checked at the start).
