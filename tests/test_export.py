@@ -52,8 +52,10 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tm
                                                  jnp.zeros(12)))
     carry = ctrl.init(None, 0.0)
     rng = np.random.default_rng(3)
+    seen = []
     for i in range(H * pool + 4):  # the first step fills the history, later ones slide it
         meas = rng.normal(0, 1, 30).astype(np.float32)
+        seen.append(meas)
         phase = np.float32(0.1 * i)
         want, carry = step(carry, jnp.asarray(meas), phase)
         got = pol.step(meas, phase)
@@ -62,6 +64,11 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tm
             np.testing.assert_allclose(pol.estimate, np.asarray(carry["estimate"]),
                                        atol=2e-4, rtol=1e-4)
     assert np.abs(got).max() <= env.torque_limit
+    # the controller's history input is the training's of the same measurements
+    want_x = networks.measurement_history(np.stack(seen)[None], H, pool)[0, -1]
+    np.testing.assert_allclose(networks.history_features(carry["hist"], H, pool), want_x,
+                               atol=1e-6)
+    np.testing.assert_allclose(pol._x0[:-1], want_x, atol=1e-6)
 
 
 def test_export_errors(env, tmp_path):
