@@ -60,19 +60,25 @@ def train_epochs(path) -> int:
     return int(train.read_run(path).step or 0)
 
 
-def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None) -> dict:
-    """{input name: Controller} from run directories (None: not evaluated)."""
+def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None,
+                      with_state: bool = True) -> dict:
+    """{input name: Controller} from run directories (None: not evaluated). with_state
+    False leaves out the policy on the true state (only with an estimator)."""
     from learning.controllers import make_controller
 
     if estimator is not None and policy is None:
         _fail("--estimator needs --policy (the estimator's state goes to that policy)")
     if policy is None and end_to_end is None:
         _fail("give --policy DIR and/or --end-to-end DIR")
+    if not with_state and estimator is None:
+        _fail("--no-state leaves the policy out unless --estimator is given: add one")
     out = {}
     try:
         if policy is not None:
             pol, pcfg = load_network(policy, "policy")
-            out["state"] = make_controller(env, gait, "state", pcfg.action_space, policy=pol)
+            if with_state:
+                out["state"] = make_controller(env, gait, "state", pcfg.action_space,
+                                               policy=pol)
             if estimator is not None:
                 est, _ = load_network(estimator, "estimator")
                 out["estimator"] = make_controller(env, gait, "estimator", pcfg.action_space,
@@ -184,7 +190,8 @@ def cmd_evaluate(a) -> None:
         _fail(str(e))
     commit = meta()["git_commit"]  # the code this run imports (HEAD may move while it runs)
     env = SoloEnv()
-    ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end)
+    ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end,
+                              with_state=not a.no_state)
     points = nominal_points(env, a.gait, a.points) if a.points else None
     try:
         res = evaluate(env, ctrls, cfg, points=points, with_expert=not a.no_expert)
@@ -286,6 +293,8 @@ def parser() -> argparse.ArgumentParser:
                    help=".npz cache of the nominal start points (written if missing)")
     e.add_argument("--no-expert", action="store_true",
                    help="skip the expert (its rollouts and its replan timing)")
+    e.add_argument("--no-state", action="store_true",
+                   help="skip the policy on the true state (with --estimator)")
     e.add_argument("--push", action="store_true", help="push recovery search")
     e.add_argument("--push-episodes", type=int, default=1, help="starts per direction")
     e.add_argument("--push-iters", type=int, default=6)

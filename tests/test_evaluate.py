@@ -286,6 +286,8 @@ def test_bad_inputs_raise(env, tmp_path):
         cli.main(["evaluate", "--gait", "hop", "--policy", str(tmp_path)])
     with pytest.raises(SystemExit, match="--estimator needs --policy"):
         cli.build_controllers(env, "trot", estimator=str(tmp_path))
+    with pytest.raises(SystemExit, match="--no-state leaves the policy out"):
+        cli.build_controllers(env, "trot", policy=str(tmp_path), with_state=False)
 
 
 def test_merge_rows_keeps_other_keys(tmp_path):
