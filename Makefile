@@ -24,7 +24,7 @@ push-demo: $(STAMP)
 # compiles on one thread, so on 2 cores two files compiling at once nearly halve the time.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
