@@ -66,14 +66,17 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
                   merge_other_devices: bool = True, **extra_meta) -> Path:
-    """Write rows; rows of other devices already in the file are kept (CPU + GPU)."""
+    """Write rows; rows of other devices already in the file are kept (CPU + GPU). The
+    devices replaced are this process's and every device the new rows name (a CPU run
+    also writes rows labelled "cpu (numpy)": rewriting them must not double them)."""
     path = (out_dir or RESULTS) / f"{name}.json"
     m = meta() | extra_meta
     kept = []
     if merge_other_devices and path.exists():
+        mine = {m["device"]} | {r.get("device") for r in rows}
         try:
             old = json.loads(path.read_text())
-            kept = [r for r in old.get("rows", []) if r.get("device") != m["device"]]
+            kept = [r for r in old.get("rows", []) if r.get("device") not in mine]
             runs = [x for x in old.get("meta", {}).get("runs", [])
                     if x.get("device") != m["device"]]
         except (json.JSONDecodeError, AttributeError):

@@ -1,0 +1,19 @@
+"""Results files: rows of other devices are kept, the rewritten ones are replaced."""
+
+import json
+
+from experiments.results_io import device_name, write_results
+
+
+def test_rewrite_replaces_every_device_it_writes(tmp_path):
+    dev = device_name()
+    path = tmp_path / "timing.json"
+    path.write_text(json.dumps({"meta": {"runs": []},
+                                "rows": [dict(device="NVIDIA H100", us_per_call=1.0)]}))
+    rows = [dict(device=dev, us_per_call=2.0), dict(device="cpu (numpy)", us_per_call=3.0)]
+    for _ in range(2):  # a stage's results are regenerated after every stage
+        write_results("timing", rows, tmp_path)
+    got = json.loads(path.read_text())["rows"]
+    assert sorted(r["device"] for r in got) == sorted(["NVIDIA H100", dev, "cpu (numpy)"])
+    write_results("timing", rows[:1], tmp_path)  # a file of this device alone
+    assert len(json.loads(path.read_text())["rows"]) == 3  # the numpy row of the old run stays
