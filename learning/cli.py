@@ -70,7 +70,7 @@ def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=No
         _fail("--estimator needs --policy (the estimator's state goes to that policy)")
     if policy is None and end_to_end is None:
         _fail("give --policy DIR and/or --end-to-end DIR")
-    if not with_state and estimator is None:
+    if not with_state and policy is not None and estimator is None:
         _fail("--no-state leaves the policy out unless --estimator is given: add one")
     out = {}
     try:
