@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE, STATE_DIM
+from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE
 
 FORMAT = "sensorloco-controller-v1"
 BN_EPS = 1e-5  # flax.linen.BatchNorm's default epsilon
@@ -125,8 +126,13 @@ def load(path) -> NumpyController:
 
 class NumpyController:
     """The exported controller in numpy (float32), one robot, stateful history. step()
-    works in preallocated buffers (about 30-40 µs on one laptop-class core, most of it
-    the seven matrix-vector products)."""
+    works in preallocated buffers; each layer's bias is folded into its weights as one
+    more input row (every input buffer ends in a constant 1), so a layer costs one
+    matrix-vector product and, between layers, one ReLU in place. A pooled history keeps
+    running block sums, so its cost does not grow with the pool. Most of the time is the
+    seven products (measured times: README, Learning)."""
+
+    RESUM_EVERY = 100_000  # steps between exact re-summations of the pooled running sums
 
     def __init__(self, header: dict, stages):
         self.kind, self.space = header["kind"], header["action_space"]
@@ -138,64 +144,118 @@ class NumpyController:
         self.limit = float(header["torque_limit"])
         self.stages = [[(np.ascontiguousarray(w, np.float32), np.asarray(b, np.float32))
                         for w, b in st] for st in stages]
-        # inputs of the two stages: [history, phase] and [first stage's output, phase]
-        self._x0 = np.zeros(self.n_hist * MEAS_DIM + 1, np.float32)
-        # the raw measurements of the last n_hist * pool steps, oldest first
-        self._raw = np.zeros((self.n_hist * self.pool, MEAS_DIM), np.float32)
-        self._blocks = self._x0[:-1].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
-        self._x1 = np.zeros(self.stages[1][0][0].shape[0], np.float32)
-        self._bufs = [[np.zeros(w.shape[1], np.float32) for w, _ in st] for st in self.stages]
-        self._tau = np.zeros(12, np.float32)
+        self._w = [[np.ascontiguousarray(np.vstack([w, b[None]]), np.float32) for w, b in st]
+                   for st in self.stages]  # [W; b]: (d_in + 1, d_out)
+        # inputs of the two stages: [history, phase, 1] and [first stage's output, phase, 1]
+        self._x0 = np.zeros(self.n_hist * MEAS_DIM + 2, np.float32)
+        self._blocks = self._x0[:-2].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
+        d1 = self._w[1][0].shape[0] - 1  # the second stage's input: output of the first + phase
+        self._x1 = np.zeros(d1 + 1, np.float32)
+        # hidden buffers [h, 1]; the first stage writes its output into _x1, the second
+        # into _a
+        self._hidden = [[np.zeros(w.shape[1] + 1, np.float32) for w in st[:-1]]
+                        for st in self._w]
+        for st in self._hidden:
+            for buf in st:
+                buf[-1] = 1.0
+        self._x0[-1] = self._x1[-1] = 1.0
+        self._first_out = self._x1[:-2]
+        self._a = np.zeros(self._w[1][-1].shape[1], np.float32)
+        self._tau, self._tmp = np.zeros(12, np.float32), np.zeros(12, np.float32)
+        n, P = self.n_hist, self.pool
+        if P == 1:  # the raw window is the input itself: slid in place, oldest first
+            self._raw = self._blocks
+        else:
+            # a ring of the last n * P measurements (_head: the oldest) and each block's
+            # running sum in float64, so that a step costs O(n) instead of O(n P): the
+            # window slides by one, so block j loses its oldest sample (logical index
+            # j P) and gains the next block's oldest ((j + 1) P; the new one for the last).
+            # The ring is float64 too (exact copies of the float32 measurements), so
+            # that the updates mix no dtypes.
+            L = n * P
+            self._raw = np.zeros((L, MEAS_DIM), np.float64)
+            self._sums = np.zeros((n, MEAS_DIM), np.float64)
+            k = (np.arange(L)[:, None] + P * np.arange(n + 1)[None, :]) % L
+            self._out_idx, self._in_idx = k[:, :-1].copy(), k[:, 1:].copy()
+            self._head, self._since = 0, 0
         self._first = True
-        self.estimate = np.zeros(STATE_DIM, np.float32)
+        # the estimator's state estimate (a view of the second stage's input)
+        self.estimate = self._first_out if self.kind == "estimator" else None
 
     def reset(self) -> None:
         """Forget the measurement history (the next step fills it with its measurement)."""
         self._first = True
 
+    def _push_pooled(self, meas) -> None:
+        """Slide the pooled history by one measurement; the block means go to _blocks."""
+        raw, sums, P = self._raw, self._sums, self.pool
+        if self._first or self._since >= self.RESUM_EVERY:
+            if self._first:
+                raw[:] = meas
+                self._head, self._first = 0, False
+            else:  # bound the round-off the running sums gather over a long run
+                raw[:] = np.roll(raw, -self._head, axis=0)
+                self._head = 0
+            sums[:] = raw.reshape(self.n_hist, P, MEAS_DIM).sum(axis=1, dtype=np.float64)
+            self._since = 0
+        h = self._head
+        leaving = raw[self._out_idx[h]]  # each block's oldest (a copy: fancy indexing)
+        raw[h] = meas  # the oldest slot takes the newest measurement
+        sums += raw[self._in_idx[h]]  # each block's new sample
+        sums -= leaving
+        self._head = h + 1 if h + 1 < raw.shape[0] else 0
+        self._since += 1
+        np.multiply(sums, 1.0 / P, out=self._blocks)
+
     @staticmethod
-    def _chain(layers, bufs, x):
-        for j, ((w, b), out) in enumerate(zip(layers, bufs)):
-            np.dot(x, w, out=out)
-            out += b
-            if j + 1 < len(layers):
-                np.maximum(out, 0.0, out=out)
-            x = out
-        return x
+    def _chain(weights, hidden, x, out):
+        """[x, 1] -> ReLU layers (into hidden[j][:-1]) -> the affine last layer into out."""
+        for w, buf in zip(weights[:-1], hidden):
+            h = buf[:-1]
+            np.dot(x, w, out=h)
+            np.maximum(h, 0.0, out=h)
+            x = buf
+        np.dot(x, weights[-1], out=out)
+        return out
 
     def step(self, meas, phase) -> np.ndarray:
         """(30,) measurement [acc, gyro, q_joints, v_joints], () gait phase in [0, 1)
         -> (12,) joint torque (a view of an internal buffer: copy it to keep it)."""
         meas = np.asarray(meas, np.float32)
-        if meas.shape != (MEAS_DIM,) or not np.isfinite(meas).all():
+        if meas.shape != (MEAS_DIM,) or not math.isfinite(meas.sum()):
             raise ValueError(f"meas must be a finite ({MEAS_DIM},) array, got {meas.shape}")
         x0, x1, raw = self._x0, self._x1, self._raw
-        if self._first:
-            raw[:] = meas
-            self._first = False
-        else:
-            raw[:-1] = raw[1:]
-            raw[-1] = meas
         if self.pool == 1:
-            self._blocks[:] = raw
+            if self._first:
+                raw[:] = meas
+                self._first = False
+            else:
+                raw[:-1] = raw[1:]
+                raw[-1] = meas
         else:
-            np.mean(raw.reshape(self.n_hist, self.pool, MEAS_DIM), axis=1, out=self._blocks)
-        x0[-1] = x1[-1] = phase
-        first = self._chain(self.stages[0], self._bufs[0], x0)
+            self._push_pooled(meas)
+        x0[-2] = x1[-2] = phase
+        first = self._chain(self._w[0], self._hidden[0], x0, self._first_out)
         if self.kind == "estimator" and self.measured:
             first[MEASURED_STATE] = meas[MEASURED_MEAS]
-        x1[:-1] = first
-        if self.kind == "estimator":
-            self.estimate = first
-        a = self._chain(self.stages[1], self._bufs[1], x1)
-        q, v, tau = meas[6:18], meas[18:30], self._tau
+        a = self._chain(self._w[1], self._hidden[1], x1, self._a)
+        q, v, tau, tmp = meas[6:18], meas[18:30], self._tau, self._tmp
         if self.space == "torque":
             tau[:] = a
-        elif self.space == "pd":
-            tau[:] = self.kp * (a - q) - self.kd * v
-        else:
-            tau[:] = a[:12] + self.kp_track * (a[12:24] - q) + self.kd_track * (a[24:] - v)
-        return np.clip(tau, -self.limit, self.limit, out=tau)
+        elif self.space == "pd":  # kp (a - q) - kd v
+            np.subtract(a, q, out=tau)
+            tau *= self.kp
+            np.multiply(v, self.kd, out=tmp)
+            tau -= tmp
+        else:  # tau_ff + kp (q_d - q) + kd (v_d - v)
+            np.subtract(a[12:24], q, out=tau)
+            tau *= self.kp_track
+            np.subtract(a[24:], v, out=tmp)
+            tmp *= self.kd_track
+            tau += tmp
+            tau += a[:12]
+        np.minimum(tau, self.limit, out=tau)
+        return np.maximum(tau, -self.limit, out=tau)
 
 
 __all__ = ["NumpyController", "fold_mlp", "from_controller", "load", "save"]

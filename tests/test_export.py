@@ -68,7 +68,26 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tm
     want_x = networks.measurement_history(np.stack(seen)[None], H, pool)[0, -1]
     np.testing.assert_allclose(networks.history_features(carry["hist"], H, pool), want_x,
                                atol=1e-6)
-    np.testing.assert_allclose(pol._x0[:-1], want_x, atol=1e-6)
+    np.testing.assert_allclose(pol._x0[:-2], want_x, atol=1e-6)
+
+
+@pytest.mark.parametrize("pool", [1, 3])
+def test_numpy_history_over_long_runs(env, pool, tmp_path):
+    """The exported controller's history (a ring with running block sums when pooled)
+    equals the training's features at every step, across many wraps of the ring, its
+    exact re-summations and a reset."""
+    ctrl = C.make_controller(env, "trot", "end_to_end", "pd",
+                             end_to_end=predictor("end_to_end", "pd", 2, pool))
+    pol = export.load(export.save(export.from_controller(ctrl), tmp_path / "c.npz"))
+    pol.RESUM_EVERY = 7  # several re-summations, at every position of the ring
+    rng = np.random.default_rng(5)
+    for run in range(2):  # the second after a reset: the history starts again
+        pol.reset()
+        seen = rng.normal(0, 3, (8 * H * pool + 5, 30)).astype(np.float32)
+        want = networks.measurement_history(seen[None], H, pool)[0]
+        for i, meas in enumerate(seen):
+            pol.step(meas, 0.5)
+            np.testing.assert_allclose(pol._x0[:-2], want[i], atol=1e-6, rtol=1e-6)
 
 
 def test_export_errors(env, tmp_path):
