@@ -65,3 +65,25 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     with pytest.raises(SystemExit, match="trained with --n-hist 10, not 20"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--n-hist", "20", "--hist-pool", "10", "--stages", "evaluate"])
+
+
+def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
+    """The reproduction's points.npz carries its gait, so `learning.cli evaluate --points`
+    takes the very starts of the reproduction's evaluation; files from before (no gait)
+    still read in the reproduction, and another gait's are refused."""
+    import numpy as np
+
+    from learning import cli
+
+    pts = dict(t=np.arange(3, dtype=np.float32), q=np.ones((3, 19), np.float32),
+               v=np.zeros((3, 18), np.float32), contact=np.ones((3, 4), np.float32))
+    path = tmp_path / "points.npz"
+    reproduce.save_points(path, "bound", pts)
+    for got in (cli.nominal_points(None, "bound", path), reproduce.read_points(path, "bound")):
+        assert set(got) == set(pts)
+        for k in pts:
+            np.testing.assert_array_equal(got[k], pts[k])
+    with pytest.raises(SystemExit, match="not 'trot'"):
+        reproduce.read_points(path, "trot")
+    np.savez(tmp_path / "old.npz", **pts)  # written before the gait field
+    assert set(reproduce.read_points(tmp_path / "old.npz", "trot")) == set(pts)
