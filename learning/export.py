@@ -142,15 +142,12 @@ class NumpyController:
         self.period = float(header["period"])
         self.kp, self.kd, self.kp_track, self.kd_track = (float(g) for g in header["gains"])
         self.limit = float(header["torque_limit"])
-        self.stages = [[(np.ascontiguousarray(w, np.float32), np.asarray(b, np.float32))
-                        for w, b in st] for st in stages]
-        self._w = [[np.ascontiguousarray(np.vstack([w, b[None]]), np.float32) for w, b in st]
-                   for st in self.stages]  # [W; b]: (d_in + 1, d_out)
+        self._w = [[np.ascontiguousarray(np.vstack([w, np.reshape(b, (1, -1))]), np.float32)
+                    for w, b in st] for st in stages]  # [W; b]: (d_in + 1, d_out)
         # inputs of the two stages: [history, phase, 1] and [first stage's output, phase, 1]
         self._x0 = np.zeros(self.n_hist * MEAS_DIM + 2, np.float32)
         self._blocks = self._x0[:-2].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
-        d1 = self._w[1][0].shape[0] - 1  # the second stage's input: output of the first + phase
-        self._x1 = np.zeros(d1 + 1, np.float32)
+        self._x1 = np.zeros(self._w[1][0].shape[0], np.float32)
         # hidden buffers [h, 1]; the first stage writes its output into _x1, the second
         # into _a
         self._hidden = [[np.zeros(w.shape[1] + 1, np.float32) for w in st[:-1]]
