@@ -202,7 +202,7 @@ def log(msg: str) -> None:
 
 # ---------------------------------------------------------------------- stages
 def stage_collect(run: Run, gait: str) -> dict:
-
+    from learning import cli
     from learning.collect import CollectConfig, Collector, collect
 
     s = run.scale
@@ -213,7 +213,7 @@ def stage_collect(run: Run, gait: str) -> dict:
     col = Collector(cfg)
     man = collect(cfg, run.gait_dir(gait) / "data", s.samples[gait], collector=col)
     if col.points is not None:  # the nominal start points, reused by the evaluation
-        save_points(run.gait_dir(gait) / "points.npz", gait, col.points)
+        cli.save_points(run.gait_dir(gait) / "points.npz", gait, col.points)
     return dict(seconds=time.perf_counter() - t0, totals=man.get("totals", {}),
                 complete=man.get("complete", False))
 
@@ -258,8 +258,7 @@ def stage_train(run: Run, gait: str) -> dict:
 def stage_dagger(run: Run, gait: str) -> dict:
     """DAgger rounds for the PD policy + estimator (learning.dagger), from the evaluation
     stage's starts, with the control; its rows go to RESULTS/dagger.json as it runs."""
-
-    from learning import dagger
+    from learning import cli, dagger
     from mjx_solo.env import SoloEnv
 
     s, g = run.scale, run.gait_dir(gait)
@@ -267,7 +266,7 @@ def stage_dagger(run: Run, gait: str) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     if not (out / "points.npz").exists():  # the evaluation stage's starts, so that
         pts = _points(run, SoloEnv(), gait)  # round 0 is its PD + estimator row
-        save_points(out / "points.npz", gait, pts)
+        cli.save_points(out / "points.npz", gait, pts)
     t0 = time.perf_counter()
     rows = dagger.run(gait, g / "data", g / "nets" / "policy_pd", out,
                       estimator=g / "nets" / "estimator", rounds=s.dagger_rounds,
@@ -377,34 +376,20 @@ def _controllers(run: Run, env, gait: str) -> dict:
     return out
 
 
-def save_points(path, gait: str, pts: dict) -> None:
-    """Start points as `learning.cli evaluate --points` reads them (with their gait)."""
-    import numpy as np
-
-    np.savez(path, gait=np.array(gait), **pts)
-
-
-def read_points(path, gait: str) -> dict:
-    """Start points saved by save_points (or, from before, without the gait field)."""
-    import numpy as np
-
-    with np.load(path) as z:
-        pts = {k: z[k] for k in z.files}
-    had = str(pts.pop("gait", gait))
-    if had != gait:
-        raise SystemExit(f"{path} holds {had!r} start points, not {gait!r}: delete it")
-    return pts
-
-
 def _points(run: Run, env, gait: str) -> dict:
-    from learning import evaluate as E
+    """The gait's evaluation starts: its collection's nominal points (points.npz, read and
+    written by learning.cli.nominal_points), computed if the collection left none."""
+    import numpy as np
+
+    from learning import cli
 
     path = run.gait_dir(gait) / "points.npz"
     if path.exists():
-        return read_points(path, gait)
-    pts = E.nominal_points(env, gait)
-    save_points(path, gait, pts)
-    return pts
+        with np.load(path) as z:
+            old = None if "gait" in z.files else {k: z[k] for k in z.files}
+        if old is not None:  # this gait's own, written before the gait field
+            cli.save_points(path, gait, old)
+    return cli.nominal_points(env, gait, path)
 
 
 def _eval_config(run: Run, gait: str):

@@ -143,8 +143,15 @@ def nominal_points(env, gait: str, path) -> dict:
     print(f"[eval] nominal {gait} trajectory -> {path}")
     pts = E.nominal_points(env, gait)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, gait=np.array(gait), **pts)
+    save_points(path, gait, pts)
     return pts
+
+
+def save_points(path, gait: str, pts: dict) -> None:
+    """Start points {t, q, v, contact} as nominal_points (and --points) reads them."""
+    import numpy as np
+
+    np.savez(path, gait=np.array(gait), **pts)
 
 
 def cmd_train(a) -> None:

@@ -77,13 +77,18 @@ def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
 
     pts = dict(t=np.arange(3, dtype=np.float32), q=np.ones((3, 19), np.float32),
                v=np.zeros((3, 18), np.float32), contact=np.ones((3, 4), np.float32))
-    path = tmp_path / "points.npz"
-    reproduce.save_points(path, "bound", pts)
-    for got in (cli.nominal_points(None, "bound", path), reproduce.read_points(path, "bound")):
+    run = reproduce.Run(reproduce.parse(["--quick", "--work", str(tmp_path)]))
+    path = run.gait_dir("bound") / "points.npz"
+    path.parent.mkdir(parents=True)
+    cli.save_points(path, "bound", pts)
+    for got in (cli.nominal_points(None, "bound", path), reproduce._points(run, None, "bound")):
         assert set(got) == set(pts)
         for k in pts:
             np.testing.assert_array_equal(got[k], pts[k])
-    with pytest.raises(SystemExit, match="not 'trot'"):
-        reproduce.read_points(path, "trot")
-    np.savez(tmp_path / "old.npz", **pts)  # written before the gait field
-    assert set(reproduce.read_points(tmp_path / "old.npz", "trot")) == set(pts)
+    with pytest.raises(SystemExit, match="not written for gait 'trot'"):
+        cli.nominal_points(None, "trot", path)
+    old = run.gait_dir("trot") / "points.npz"  # written before the gait field
+    old.parent.mkdir(parents=True)
+    np.savez(old, **pts)
+    assert set(reproduce._points(run, None, "trot")) == set(pts)
+    assert set(cli.nominal_points(None, "trot", old)) == set(pts)  # now with its gait
