@@ -160,16 +160,21 @@ def run_expert(expert: MPC.Expert, starts: dict, seconds: float, command,
 
 def episode_metrics(log: Log, t0, seconds: float, v_cmd: float) -> dict:
     """Per episode (numpy, (N,)): success, v_forward, velocity_error, height (the mean
-    base height over the second half) and min_height over the whole episode."""
+    base height over the second half), min_height over the whole episode and fall_time
+    (seconds from the start to the first failed log entry; NaN for a success)."""
     t, q, v = (np.asarray(a) for a in (log.t, log.q, log.v))
     second = (t - np.asarray(t0)[:, None]) >= 0.5 * seconds - 1e-6  # (N, S)
     w = second / second.sum(1, keepdims=True)
     yaw = np.asarray(jax.vmap(jax.vmap(quat_yaw))(jnp.asarray(q[..., 3:7])))
     v_fwd = np.cos(yaw) * v[..., 0] + np.sin(yaw) * v[..., 1]
     v_mean = (w * v_fwd).sum(1)
-    return dict(success=~np.asarray(log.failed)[:, -1], v_forward=v_mean,
+    failed = np.asarray(log.failed, bool)
+    first = np.argmax(failed, axis=1)  # the flag is sticky: its first True
+    fall = np.where(failed[:, -1], np.take_along_axis(t, first[:, None], 1)[:, 0]
+                    - np.asarray(t0), np.nan)
+    return dict(success=~failed[:, -1], v_forward=v_mean,
                 velocity_error=np.abs(v_mean - v_cmd), height=(w * q[..., 2]).sum(1),
-                min_height=q[..., 2].min(1))
+                min_height=q[..., 2].min(1), fall_time=fall)
 
 
 def _mean(x, mask) -> float | None:
@@ -178,13 +183,20 @@ def _mean(x, mask) -> float | None:
 
 def summarize(m: dict, valid, expert: dict | None = None) -> dict:
     """Aggregate episode_metrics over the valid starts (means over successes; None
-    where no episode qualifies)."""
+    where no episode qualifies). fall_time_s: the falls' times from their starts, as
+    quartiles [25%, 50%, 75%] (None without a fall): falls in the first second point at
+    the start, late ones at a drift."""
     valid = np.asarray(valid, bool)
     ok = m["success"] & valid
     out = dict(n=int(valid.sum()), n_invalid=int((~valid).sum()),
                success_rate=float(ok.sum() / max(valid.sum(), 1)),
                velocity_error=_mean(m["velocity_error"], ok),
                v_forward=_mean(m["v_forward"], ok), height=_mean(m["height"], ok))
+    if "fall_time" in m:
+        fell = valid & ~m["success"]
+        out["fall_time_s"] = ([round(float(x), 3) for x in
+                               np.percentile(m["fall_time"][fell], [25, 50, 75])]
+                              if fell.any() else None)
     if expert is not None:
         both = ok & expert["success"]
         out["velocity_error_expert"] = _mean(np.abs(m["v_forward"] - expert["v_forward"]), both)

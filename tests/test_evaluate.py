@@ -178,6 +178,10 @@ def test_zero_torque_fails_and_expert_succeeds(shared, env):
     assert res["zero"]["success_rate"] == 0.0 and res["zero"]["velocity_error"] is None
     assert res["expert"]["success_rate"] == 1.0
     assert (m["expert"]["min_height"] > 0.15).all()
+    assert ((m["zero"]["fall_time"] > 0) & (m["zero"]["fall_time"] <= 0.3)).all()
+    assert np.isnan(m["expert"]["fall_time"]).all() and res["expert"]["fall_time_s"] is None
+    lo, mid, hi = res["zero"]["fall_time_s"]
+    assert 0 < lo <= mid <= hi <= 0.3
     assert 0.0 < res["expert"]["v_forward"] < 0.8 and res["expert"]["velocity_error"] < 0.5
     assert res["logs"]["expert"].q.shape == res["logs"]["zero"].q.shape == (8, 30, 19)
     # the zero-torque kind itself
@@ -185,6 +189,23 @@ def test_zero_torque_fails_and_expert_succeeds(shared, env):
     tau, _ = z.act_core(z.init(None, 0.0), jnp.ones(43), jnp.ones(30), 0.1, jnp.ones(12),
                         jnp.ones(12))
     assert np.all(np.asarray(tau) == 0)
+
+
+def test_fall_time_is_the_first_failed_entry():
+    """Two episodes of 5 log entries every 10 ms from t0 = 1 s: the second fails at its
+    fourth entry (and stays failed), the first never."""
+    t = np.tile(1.0 + 0.01 * np.arange(1, 6), (2, 1))
+    q = np.zeros((2, 5, 19))
+    q[..., 2], q[..., 3] = 0.2, 1.0
+    failed = np.zeros((2, 5), bool)
+    failed[1, 3:] = True
+    log = C.Log(t=t, q=q, v=np.zeros((2, 5, 18)), failed=failed)
+    m = E.episode_metrics(log, np.ones(2), 0.05, 0.0)
+    assert np.isnan(m["fall_time"][0]) and m["fall_time"][1] == pytest.approx(0.04)
+    assert list(m["success"]) == [True, False]
+    s = E.summarize(m, np.ones(2, bool))
+    assert s["success_rate"] == 0.5 and s["fall_time_s"] == [0.04, 0.04, 0.04]
+    assert E.summarize(m, np.array([True, False]))["fall_time_s"] is None
 
 
 def test_pd_and_structured_policies_give_the_known_torque(env):
