@@ -164,7 +164,8 @@ def cmd_train(a) -> None:
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
               batch_size=a.batch_size, n_hist=a.n_hist, hist_pool=a.hist_pool,
               seed=a.seeds[0], unroll=a.unroll,
-              input_noise=a.input_noise)
+              input_noise=a.input_noise, start_oversample=a.start_oversample,
+              start_window_ms=a.start_window_ms)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -281,6 +282,10 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--input-noise", type=float, default=0.0,
                    help="std of Gaussian noise on the normalized inputs while training, "
                         "in data stds (not on the phase): robustness to estimation errors")
+    t.add_argument("--start-oversample", type=int, default=1,
+                   help="repeat the first --start-window-ms steps of every training "
+                        "rollout this many times per epoch (the padded-history start)")
+    t.add_argument("--start-window-ms", type=int, default=300)
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

@@ -65,13 +65,21 @@ class TrainConfig:
     # (not to the phase, the last input, which comes from the clock), in units of the
     # data's std: robustness to the estimator's and the sensors' errors. 0: none.
     input_noise: float = 0.0
+    # the first start_window_ms 1 ms steps of every training rollout appear
+    # start_oversample times in each epoch (1: once, as every other step). At a
+    # rollout's start the history is padded with its first measurement
+    # (networks.measurement_history), so an estimator with a long history errs most
+    # there (README, Learning) while those steps are a few % of the data.
+    start_oversample: int = 1
+    start_window_ms: int = 300
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
         if self.hist_pool < 1 or (self.network == "policy" and self.hist_pool != 1):
             raise ValueError(f"TrainConfig.hist_pool must be >= 1, and 1 for a policy (its "
                              f"input is the state, not a history), got {self.hist_pool}")
-        for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk", "unroll"):
+        for name in ("batch_size", "epochs", "checkpoint_every", "eval_chunk", "unroll",
+                     "start_oversample", "start_window_ms"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.input_noise >= 0:
@@ -172,7 +180,12 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
                                  "trained on (normalizers do not match)")
         in_n, out_n = norms
     f = lambda a, n: (a - np.asarray(n.mean)) / np.asarray(n.std)  # noqa: E731
-    xtr, ytr = f(x[tr], in_n).reshape(-1, x.shape[-1]), f(y[tr], out_n).reshape(-1, y.shape[-1])
+    xtr, ytr = f(x[tr], in_n), f(y[tr], out_n)  # (K, T, d)
+    if config.start_oversample > 1:  # the rollouts' first steps again, k - 1 more times
+        w = min(config.start_window_ms, x.shape[1])
+        xtr = np.concatenate([xtr] + [xtr[:, :w]] * (config.start_oversample - 1), 1)
+        ytr = np.concatenate([ytr] + [ytr[:, :w]] * (config.start_oversample - 1), 1)
+    xtr, ytr = xtr.reshape(-1, x.shape[-1]), ytr.reshape(-1, y.shape[-1])
     if xtr.shape[0] < config.batch_size:
         raise ValueError(f"{xtr.shape[0]} training samples < batch_size {config.batch_size}")
     xte, yte = f(x[te], in_n).reshape(-1, x.shape[-1]), f(y[te], out_n).reshape(-1, y.shape[-1])

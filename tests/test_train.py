@@ -228,6 +228,29 @@ def test_input_noise_spares_the_phase(data):
         T.TrainConfig(input_noise=-0.1)
 
 
+def test_start_oversample_repeats_each_training_rollouts_first_steps(data):
+    """start_oversample 3, window 10 of 50 steps: each of the 18 training rollouts gives
+    its 50 steps and twice more its first 10; the normalizers and the test split stay
+    those of the plain run."""
+    cfg = replace(TINY, start_oversample=3, start_window_ms=10)
+    d, in_n, out_n, tr, te = T.prepare(cfg, data)
+    d1, in1, out1, tr1, te1 = T.prepare(TINY, data)
+    assert d.x_train.shape == (18 * (50 + 2 * 10), 44) and d.y_train.shape[0] == 18 * 70
+    np.testing.assert_array_equal(tr, tr1)
+    np.testing.assert_array_equal(np.asarray(d.x_test), np.asarray(d1.x_test))
+    np.testing.assert_array_equal(in_n.mean, in1.mean)
+    x = np.asarray(d.x_train).reshape(18, 70, 44)
+    x1 = np.asarray(d1.x_train).reshape(18, 50, 44)
+    np.testing.assert_array_equal(x[:, :50], x1)
+    np.testing.assert_array_equal(x[:, 50:60], x1[:, :10])
+    np.testing.assert_array_equal(x[:, 60:], x1[:, :10])
+    y = np.asarray(d.y_train).reshape(18, 70, 12)
+    np.testing.assert_array_equal(y[:, 60:], np.asarray(d1.y_train).reshape(18, 50, 12)[:, :10])
+    for bad in (dict(start_oversample=0), dict(start_window_ms=0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            replace(TINY, **bad)
+
+
 def test_split_groups_keeps_each_datasets_split(data):
     one = T.split_groups([20], 0.1, 3)
     for a, b in zip(one, T.split_rollouts(20, 0.1, 3)):
