@@ -84,20 +84,13 @@ def closed_loop_error(log, recs, std, log_every: int) -> dict:
 def test_split_error(pred, config, data_dir) -> dict:
     """The estimator's (networks.Predictor, TrainConfig) per-group error on the test
     rollouts of its own split."""
-    import jax
     import numpy as np
 
-    from learning import networks, store, train
+    from experiments.estimator_transient import test_split_predictions
 
-    arrays, groups = store.load_aggregate([data_dir])
-    x, y = train.inputs_targets(config, arrays)
-    _, te = train.split_groups(groups, config.test_fraction, config.split_seed)
-    fn = jax.jit(networks.apply)
-    xt, yt = x[te].reshape(-1, x.shape[-1]), y[te].reshape(-1, y.shape[-1])
-    err = np.zeros(y.shape[-1])
-    for i in range(0, len(xt), 8192):
-        err += np.abs(np.asarray(fn(pred, xt[i:i + 8192])) - yt[i:i + 8192]).sum(0)
-    return group_errors(err / len(xt), pred.out_norm.std)
+    est, truth = test_split_predictions(pred, config, data_dir)
+    err = np.abs(est - truth).reshape(-1, truth.shape[-1]).mean(0)
+    return group_errors(err, pred.out_norm.std)
 
 
 def plot(rows, path) -> None:
