@@ -81,12 +81,27 @@ def closed_loop_error(log, recs, std, log_every: int) -> dict:
     return group_errors(err, std)
 
 
+def test_split_predictions(pred, config, data_dir):
+    """(estimate, truth), both (K_test, T, 43), of an estimator (networks.Predictor,
+    TrainConfig) on the test rollouts of its own split of data_dir."""
+    import jax
+    import numpy as np
+
+    from learning import networks, store, train
+
+    arrays, groups = store.load_aggregate([data_dir])
+    x, y = train.inputs_targets(config, arrays)
+    _, te = train.split_groups(groups, config.test_fraction, config.split_seed)
+    fn = jax.jit(networks.apply)
+    xt = x[te].reshape(-1, x.shape[-1])
+    est = np.concatenate([np.asarray(fn(pred, xt[i:i + 8192])) for i in range(0, len(xt), 8192)])
+    return est.reshape(y[te].shape), y[te]
+
+
 def test_split_error(pred, config, data_dir) -> dict:
     """The estimator's (networks.Predictor, TrainConfig) per-group error on the test
     rollouts of its own split."""
     import numpy as np
-
-    from experiments.estimator_transient import test_split_predictions
 
     est, truth = test_split_predictions(pred, config, data_dir)
     err = np.abs(est - truth).reshape(-1, truth.shape[-1]).mean(0)

@@ -36,23 +36,6 @@ def parse(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def test_split_predictions(pred, config, data_dir):
-    """(estimate, truth), both (K_test, T, 43), of an estimator (networks.Predictor,
-    TrainConfig) on the test rollouts of its own split of data_dir."""
-    import jax
-    import numpy as np
-
-    from learning import networks, store, train
-
-    arrays, groups = store.load_aggregate([data_dir])
-    x, y = train.inputs_targets(config, arrays)
-    _, te = train.split_groups(groups, config.test_fraction, config.split_seed)
-    fn = jax.jit(networks.apply)
-    xt = x[te].reshape(-1, x.shape[-1])
-    est = np.concatenate([np.asarray(fn(pred, xt[i:i + 8192])) for i in range(0, len(xt), 8192)])
-    return est.reshape(y[te].shape), y[te]
-
-
 def transient_rows(est, truth, std, edges) -> list[dict]:
     """One row per window [edges[i], edges[i+1]) of time since the start: error_all and
     error_<group> (mean |est - truth| / std)."""
@@ -103,6 +86,7 @@ def main(argv=None) -> None:
     if len(args.edges) < 2 or sorted(args.edges) != list(args.edges) or args.edges[0] < 0:
         raise SystemExit("--edges needs two or more increasing times >= 0")
     from experiments import results_io
+    from experiments.estimator_ablation import test_split_predictions
     from learning import store, train
 
     man = store.read_manifest(args.data)

@@ -192,11 +192,10 @@ def summarize(m: dict, valid, expert: dict | None = None) -> dict:
                success_rate=float(ok.sum() / max(valid.sum(), 1)),
                velocity_error=_mean(m["velocity_error"], ok),
                v_forward=_mean(m["v_forward"], ok), height=_mean(m["height"], ok))
-    if "fall_time" in m:
-        fell = valid & ~m["success"]
-        out["fall_time_s"] = ([round(float(x), 3) for x in
-                               np.percentile(m["fall_time"][fell], [25, 50, 75])]
-                              if fell.any() else None)
+    fell = valid & ~m["success"]
+    out["fall_time_s"] = ([round(float(x), 3) for x in
+                           np.percentile(m["fall_time"][fell], [25, 50, 75])]
+                          if fell.any() else None)
     if expert is not None:
         both = ok & expert["success"]
         out["velocity_error_expert"] = _mean(np.abs(m["v_forward"] - expert["v_forward"]), both)

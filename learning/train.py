@@ -182,9 +182,8 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
     f = lambda a, n: (a - np.asarray(n.mean)) / np.asarray(n.std)  # noqa: E731
     xtr, ytr = f(x[tr], in_n), f(y[tr], out_n)  # (K, T, d)
     if config.start_oversample > 1:  # the rollouts' first steps again, k - 1 more times
-        w = min(config.start_window_ms, x.shape[1])
-        xtr = np.concatenate([xtr] + [xtr[:, :w]] * (config.start_oversample - 1), 1)
-        ytr = np.concatenate([ytr] + [ytr[:, :w]] * (config.start_oversample - 1), 1)
+        k, w = config.start_oversample, min(config.start_window_ms, x.shape[1])
+        xtr, ytr = (np.concatenate([a] + [a[:, :w]] * (k - 1), 1) for a in (xtr, ytr))
     xtr, ytr = xtr.reshape(-1, x.shape[-1]), ytr.reshape(-1, y.shape[-1])
     if xtr.shape[0] < config.batch_size:
         raise ValueError(f"{xtr.shape[0]} training samples < batch_size {config.batch_size}")
