@@ -45,7 +45,10 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
             ("end_to_end", "end_to_end", "pd"))
 # learning.train.TrainConfig's defaults of the options a train marker records (a marker
 # from before an option existed was trained with its default)
-TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1)
+TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
+                      start_window_ms=300)
+# the options of the networks that read the measurements (the policies keep the defaults)
+HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms")
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,12 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--hist-pool", type=int, default=1,
                    help="1 ms steps averaged into each block (the paper: 1, i.e. the last "
                         "10 ms; 10 with --n-hist 20: 200 ms, learning.networks)")
+    p.add_argument("--start-oversample", type=int, default=1,
+                   help="the estimator's and the end-to-end network's training repeats the "
+                        "first --start-window-ms of every rollout this many times per epoch "
+                        "(learning.cli train --start-oversample; 1: not, as the paper)")
+    p.add_argument("--start-window-ms", type=int, default=300,
+                   help="the rollouts' first steps that --start-oversample repeats")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -152,6 +161,11 @@ class Run:
         if self.n_hist < 1 or self.hist_pool < 1:
             raise ValueError(f"--n-hist and --hist-pool must be >= 1, got {args.n_hist}, "
                              f"{args.hist_pool}")
+        self.start_oversample = int(args.start_oversample)
+        self.start_window_ms = int(args.start_window_ms)
+        if self.start_oversample < 1 or self.start_window_ms < 1:
+            raise ValueError(f"--start-oversample and --start-window-ms must be >= 1, got "
+                             f"{args.start_oversample}, {args.start_window_ms}")
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -178,14 +192,19 @@ class Run:
         return self.input_noise if network == "policy" else 0.0
 
     def history(self, network: str) -> dict:
-        """TrainConfig's n_hist, hist_pool of a network (the policies read the state)."""
+        """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms of a network
+        (the policies read the state: the defaults)."""
         if network == "policy":
-            return dict(n_hist=TRAIN_DEFAULTS["n_hist"], hist_pool=1)
-        return dict(n_hist=self.n_hist, hist_pool=self.hist_pool)
+            return {k: TRAIN_DEFAULTS[k] for k in HISTORY_OPTIONS}
+        return dict(n_hist=self.n_hist, hist_pool=self.hist_pool,
+                    start_oversample=self.start_oversample,
+                    start_window_ms=self.start_window_ms)
 
     def training(self) -> dict:
         """What a work directory's networks were trained with (the train marker)."""
-        return dict(input_noise=self.input_noise, n_hist=self.n_hist, hist_pool=self.hist_pool)
+        return dict(input_noise=self.input_noise, n_hist=self.n_hist, hist_pool=self.hist_pool,
+                    start_oversample=self.start_oversample,
+                    start_window_ms=self.start_window_ms)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -321,20 +340,26 @@ def _log_lines(path: Path) -> list[str]:
     return path.read_text(errors="replace").splitlines() if path.exists() else []
 
 
+def train_args(run: Run, network: str, space: str, data_dir: Path, out: Path) -> list[str]:
+    """`learning.cli` arguments that train one network as stage_train does in-process."""
+    s = run.scale
+    return ["train", "--data", str(data_dir), "--network", network, "--action-space", space,
+            "--epochs", str(s.epochs), "--batch-size", str(s.batch_size),
+            "--seeds", str(run.seed), "--unroll", str(s.unroll),
+            "--input-noise", str(run.noise(network)),
+            *[a for k, v in run.history(network).items()
+              for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]
+
+
 def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
     import subprocess
 
-    s, last_report = run.scale, time.monotonic()
+    last_report = time.monotonic()
     while todo or running:
         while todo and len(running) < run.train_procs:
             name, network, space = todo.pop(0)
-            cmd = [sys.executable, "-m", "learning.cli", "train", "--data", str(data_dir),
-                   "--network", network, "--action-space", space, "--epochs", str(s.epochs),
-                   "--batch-size", str(s.batch_size), "--seeds", str(run.seed),
-                   "--unroll", str(s.unroll), "--input-noise", str(run.noise(network)),
-                   "--n-hist", str(run.history(network)["n_hist"]),
-                   "--hist-pool", str(run.history(network)["hist_pool"]),
-                   "--out", str(nets / name)]
+            cmd = [sys.executable, "-m", "learning.cli", *train_args(run, network, space,
+                                                                      data_dir, nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
                                               env=env, preexec_fn=_die_with_parent), f)
@@ -555,7 +580,7 @@ def stage_push(run: Run, gait: str) -> dict:
 
 def stage_timing(run: Run, gait: str) -> dict:
     from learning import evaluate as E
-    from learning import export, timing
+    from learning import export, export_c, timing
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
@@ -574,6 +599,12 @@ def stage_timing(run: Run, gait: str) -> dict:
             rows.append(dict(what=f"{space} policy, {inp} input, numpy export", gait=gait,
                              device="cpu (numpy)", us_per_call=us))
             log(f"{gait}: {rows[-1]['what']}: {us:.1f} us per action")
+            # the same export in C (learning/c), as a robot's computer would run it
+            us = timing.c_controller_us(path, 100 * run.scale.timing_calls)
+            rows.append(dict(what=f"{space} policy, {inp} input, C export", gait=gait,
+                             device=f"cpu (C, one core, {' '.join(export_c.DEFAULT_FLAGS)})",
+                             us_per_call=us))
+            log(f"{gait}: {rows[-1]['what']}: {us:.2f} us per action")
     us = timing.expert_replan_us(E.expert_for(env, gait), _eval_config(run, gait).command)
     rows.append(dict(what="nmpc replan", gait=gait, device=cpu, us_per_call=us))
     log(f"{gait}: NMPC replan: {us / 1000:.1f} ms")

@@ -57,6 +57,14 @@ def numpy_controller_us(pol, n: int = 2000) -> float:
     return median_us(lambda: pol.step(meas, 0.3), (), n)
 
 
+def c_controller_us(exp, n: int = 20000) -> float:
+    """Median µs of one step of the C controller (learning.export_c) of an export, timed
+    inside C on a fixed measurement (no Python in the measured interval)."""
+    from learning.export_c import CController
+
+    return float(np.median(CController(exp).bench_ns(n)) / 1e3)
+
+
 def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
     """Median µs of jit(expert.replan) on one robot at q0, warm-started from one replan."""
     device = _cpu() if device is None else device
@@ -68,4 +76,5 @@ def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
         return median_us(fn, (mpc, s, cmd), n)
 
 
-__all__ = ["controller_us", "expert_replan_us", "median_us", "numpy_controller_us"]
+__all__ = ["c_controller_us", "controller_us", "expert_replan_us", "median_us",
+           "numpy_controller_us"]

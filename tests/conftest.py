@@ -4,6 +4,9 @@ environments so compiled functions are shared across tests."""
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # quiet XLA cache-loader logs
+# the C controller's library (learning.export_c) is built into the build folder
+os.environ.setdefault("SENSORLOCO_CACHE", os.path.join(os.path.dirname(__file__), "..",
+                                                       "build", "cache"))
 
 import jax
 

@@ -105,3 +105,94 @@ def test_export_errors(env, tmp_path):
     pol = export.load(export.save(export.from_controller(ctrl), tmp_path / "c.npz"))
     with pytest.raises(ValueError, match="finite"):
         pol.step(np.full(30, np.nan), 0.0)
+
+
+@pytest.mark.parametrize("kind,space,measured,pool", [
+    ("estimator", "pd", True, 1), ("estimator", "structured", False, 4),
+    ("end_to_end", "torque", True, 1), ("end_to_end", "pd", True, 3)])
+def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, tmp_path):
+    """The C controller (learning/c) steps as the numpy export: history, both stages,
+    the measured components, the torque law and its clip, over ring wraps, exact
+    re-summations and a reset; a NaN measurement is refused."""
+    from learning import export_c
+
+    if kind == "estimator":
+        ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
+                                 estimator=predictor("estimator", space, 1, pool),
+                                 measured=measured)
+    else:
+        ctrl = C.make_controller(env, "trot", kind, space,
+                                 end_to_end=predictor("end_to_end", space, 2, pool))
+    path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
+    pol, cpol = export.load(path), export_c.CController(path)
+    pol.RESUM_EVERY = 7
+    cpol.set_resum_every(7)
+    rng = np.random.default_rng(11)
+    clipped = 0
+    for run in range(2):
+        pol.reset()
+        cpol.reset()
+        for i in range(6 * H * pool + 5):
+            meas = rng.normal(0, 1, 30).astype(np.float32)
+            phase = np.float32((0.07 * i) % 1.0)
+            want = pol.step(meas, phase).copy()
+            got = cpol.step(meas, phase)
+            np.testing.assert_allclose(cpol.history[:-1], pol._x0[:-2], atol=1e-6, rtol=1e-6)
+            np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+            if kind == "estimator":
+                np.testing.assert_allclose(cpol.estimate, pol.estimate, atol=1e-5, rtol=1e-5)
+            clipped += int((np.abs(want) >= env.torque_limit).sum())
+    assert clipped > 0  # the clip was exercised
+    with pytest.raises(ValueError, match="finite"):
+        cpol.step(np.full(30, np.nan, np.float32), 0.0)
+
+
+def test_c_sources_compile_into_a_program(env, tmp_path):
+    """write_sources gives a self-contained C program's parts: compiled with a main that
+    steps the parameters of controller_params.h, it prints the library's torques."""
+    import subprocess
+
+    from learning import export_c
+
+    ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy", "pd", 0),
+                             estimator=predictor("estimator", "pd", 1, 2), measured=True)
+    exp = export.from_controller(ctrl)
+    out = export_c.write_sources(exp, tmp_path / "robot")
+    (out / "main.c").write_text(
+        '#include <stdio.h>\n#include "sensorloco_controller.h"\n#include "controller_params.h"\n'
+        "int main(void) {\n  slc_controller *c = slc_create(SLC_INTS, SLC_FLOATS, SLC_WEIGHTS);\n"
+        "  if (!c) return 2;\n  float meas[30], tau[12];\n"
+        "  for (int k = 0; k < 30; ++k) meas[k] = 0.05f * k - 0.7f;\n"
+        "  for (int i = 0; i < 9; ++i) {\n"
+        "    meas[i % 30] += 0.1f;\n    slc_step(c, meas, 0.1f * i, tau);\n  }\n"
+        '  for (int j = 0; j < 12; ++j) printf("%.9g\\n", tau[j]);\n'
+        "  slc_free(c);\n  return 0;\n}\n")
+    exe = tmp_path / "robot" / "demo"
+    subprocess.run(["cc", "-O2", "-std=c99", "-o", str(exe), str(out / "main.c"),
+                    str(out / "sensorloco_controller.c"), "-lm"], check=True)
+    got = np.array(subprocess.run([str(exe)], capture_output=True, text=True,
+                                  check=True).stdout.split(), np.float32)
+    cpol = export_c.CController(exp)
+    meas = (0.05 * np.arange(30) - 0.7).astype(np.float32)
+    for i in range(9):
+        meas[i % 30] += np.float32(0.1)
+        want = cpol.step(meas, np.float32(0.1) * i)
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_c_export_errors(env, tmp_path):
+    from learning import export_c
+
+    ctrl = C.make_controller(env, "trot", "estimator", "pd", policy=predictor("policy", "pd", 0),
+                             estimator=predictor("estimator", "pd", 1))
+    exp = export.from_controller(ctrl)
+    bad = dict(exp, stages=[exp["stages"][0], exp["stages"][1][1:]])  # a layer missing
+    with pytest.raises(ValueError, match="chain"):
+        export_c.pack(bad)
+    nan = dict(exp, stages=[[(w * np.nan, b) for w, b in exp["stages"][0]], exp["stages"][1]])
+    with pytest.raises(ValueError, match="non-finite"):
+        export_c.pack(nan)
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        export_c.build(cc="no-such-cc")
+    with pytest.raises(ValueError, match="shape|finite"):
+        export_c.CController(exp).step(np.zeros(29, np.float32), 0.0)

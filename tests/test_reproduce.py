@@ -53,11 +53,20 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
 
     assert {k: getattr(TrainConfig(), k) for k in reproduce.TRAIN_DEFAULTS} == \
         reproduce.TRAIN_DEFAULTS
-    run = reproduce.Run(reproduce.parse(["--quick", "--n-hist", "20", "--hist-pool", "10"]))
+    run = reproduce.Run(reproduce.parse(["--quick", "--n-hist", "20", "--hist-pool", "10",
+                                         "--start-oversample", "4", "--start-window-ms", "200"]))
     assert [run.history(net) for _, net, _ in reproduce.NETWORKS] == \
-        [dict(n_hist=10, hist_pool=1)] * 3 + [dict(n_hist=20, hist_pool=10)] * 2
-    for _, net, space in reproduce.NETWORKS:  # every network's options are valid
-        TrainConfig(network=net, action_space=space, **run.history(net))
+        [dict(n_hist=10, hist_pool=1, start_oversample=1, start_window_ms=300)] * 3 + \
+        [dict(n_hist=20, hist_pool=10, start_oversample=4, start_window_ms=200)] * 2
+    with pytest.raises(ValueError, match="start-oversample"):
+        reproduce.Run(reproduce.parse(["--quick", "--start-oversample", "0"]))
+    from learning import cli
+
+    for _, net, space in reproduce.NETWORKS:  # every network's options are valid, and a
+        TrainConfig(network=net, action_space=space, **run.history(net))  # process gets them
+        a = cli.parser().parse_args(reproduce.train_args(run, net, space, tmp_path, tmp_path))
+        assert {k: getattr(a, k) for k in run.history(net)} == run.history(net)
+        assert a.input_noise == run.noise(net) and a.network == net
     with pytest.raises(ValueError, match="hist-pool must be >= 1"):
         reproduce.Run(reproduce.parse(["--quick", "--hist-pool", "0"]))
     (tmp_path / "trot").mkdir()
