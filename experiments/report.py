@@ -28,6 +28,7 @@ PAPER = {
     ("pd", "end_to_end"): {"trot": True, "jump": False, "bound": False},
 }
 PAPER_POLICY_MS, PAPER_NMPC_MS = 0.5, 35.0
+TARGET_C_US = 50.0  # issue 6: policy compute time per action on one CPU core
 
 
 def _rows(results: Path, name: str) -> list[dict]:
@@ -121,6 +122,11 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             out.append(f"| policy compute time per action <= {PAPER_POLICY_MS} ms | all | "
                        f"{PAPER_POLICY_MS} ms | {max(pol) / 1000:.3f} ms (slowest) | "
                        f"{'yes' if max(pol) / 1000 <= PAPER_POLICY_MS else 'NO'} |")
+        cexp = [r["us_per_call"] for r in tm if r["what"].endswith("C export")]
+        if cexp:  # the form a robot runs (learning/c): the issue's 50 µs per action
+            out.append(f"| deployed controller (C export) per action <= {TARGET_C_US:.0f} µs "
+                       f"| all | {PAPER_POLICY_MS} ms | {max(cexp):.1f} µs (slowest) | "
+                       f"{'yes' if max(cexp) <= TARGET_C_US else 'NO'} |")
         if nm:
             out.append(f"| NMPC replan about {PAPER_NMPC_MS:.0f} ms | all | {PAPER_NMPC_MS} ms "
                        f"| {min(nm) / 1000:.1f}-{max(nm) / 1000:.1f} ms | (ours, measured "

@@ -101,3 +101,18 @@ def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
     np.savez(old, **pts)
     assert set(reproduce._points(run, None, "trot")) == set(pts)
     assert set(cli.nominal_points(None, "trot", old)) == set(pts)  # now with its gait
+
+
+@pytest.mark.parametrize("slowest,verdict", [(41.0, "yes"), (60.5, "NO")])
+def test_report_judges_the_c_export_against_50_us(tmp_path, slowest, verdict):
+    rows = [dict(what="pd policy, estimator input, numpy export", gait="trot",
+                 device="cpu (numpy)", us_per_call=70.0),
+            dict(what="pd policy, estimator input, C export", gait="trot", device="cpu (C)",
+                 us_per_call=28.0),
+            dict(what="pd policy, end_to_end input, C export", gait="bound", device="cpu (C)",
+                 us_per_call=slowest),
+            dict(what="nmpc replan", gait="trot", device="cpu", us_per_call=6800.0)]
+    (tmp_path / "timing.json").write_text(json.dumps({"rows": rows}))
+    text = report.write(tmp_path, tmp_path, gaits=["trot", "bound"]).read_text()
+    assert (f"| deployed controller (C export) per action <= 50 µs | all | 0.5 ms | "
+            f"{slowest:.1f} µs (slowest) | {verdict} |") in text
