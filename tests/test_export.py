@@ -33,18 +33,22 @@ def predictor(name, space, seed, pool=1):
     return networks.Predictor(net, v, norm(d_in), norm(d_out), hist_pool=pool)
 
 
+def proprioceptive(env, kind, space, measured, pool):
+    """An "estimator" or "end_to_end" controller of small random networks."""
+    if kind == "estimator":
+        return C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
+                                 estimator=predictor("estimator", space, 1, pool),
+                                 measured=measured)
+    return C.make_controller(env, "trot", kind, space,
+                             end_to_end=predictor("end_to_end", space, 2, pool))
+
+
 @pytest.mark.parametrize("kind,space,measured,pool", [
     ("estimator", "pd", True, 1), ("estimator", "pd", False, 1),
     ("estimator", "structured", True, 1), ("end_to_end", "torque", True, 1),
     ("estimator", "pd", False, 4), ("end_to_end", "pd", True, 2)])
 def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tmp_path):
-    if kind == "estimator":
-        ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
-                                 estimator=predictor("estimator", space, 1, pool),
-                                 measured=measured)
-    else:
-        ctrl = C.make_controller(env, "trot", kind, space,
-                                 end_to_end=predictor("end_to_end", space, 2, pool))
+    ctrl = proprioceptive(env, kind, space, measured, pool)
     assert ctrl.hist_pool == pool
     path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
     pol = export.load(path)
@@ -116,13 +120,7 @@ def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, tmp_
     re-summations and a reset; a NaN measurement is refused."""
     from learning import export_c
 
-    if kind == "estimator":
-        ctrl = C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
-                                 estimator=predictor("estimator", space, 1, pool),
-                                 measured=measured)
-    else:
-        ctrl = C.make_controller(env, "trot", kind, space,
-                                 end_to_end=predictor("end_to_end", space, 2, pool))
+    ctrl = proprioceptive(env, kind, space, measured, pool)
     path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
     pol, cpol = export.load(path), export_c.CController(path)
     pol.RESUM_EVERY = 7
