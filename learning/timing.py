@@ -1,11 +1,13 @@
 """Compute time per action (section 4.2: ~0.5 ms for the policy, ~35 ms per NMPC replan).
 
-Both are measured the same way on one robot: the step is jitted and compiled first,
-then called n times with block_until_ready, and the median wall time is reported in
-microseconds. The learned controller's step is Controller.act_core (network forward
-passes and, for "estimator" / "end_to_end", the history update; inputs are the
-robot-side arrays, not the simulator state). The expert's is Expert.replan (contact
-plan, ADMM, iLQR) from a warm MPC state. By default both run on the CPU device.
+Both are measured the same way on one robot: the step is jitted and compiled first, then
+called n times with block_until_ready; the calls are cut into 5 consecutive blocks and
+the smallest block median is reported in microseconds (the shared 2-core machine has
+slow periods of seconds that would otherwise move a median by up to 2x; measured). The
+learned controller's step is Controller.act_core (network forward passes and, for
+"estimator" / "end_to_end", the history update; inputs are the robot-side arrays, not
+the simulator state). The expert's is Expert.replan (contact plan, ADMM, iLQR) from a
+warm MPC state. By default both run on the CPU device.
 """
 
 from __future__ import annotations
@@ -19,13 +21,25 @@ import numpy as np
 from learning.controllers import Controller
 from learning.networks import MEAS_DIM, STATE_DIM
 
+BLOCKS = 5  # blocks of a timing series (block_median_us)
+
 
 def _cpu():
     return jax.devices("cpu")[0]
 
 
-def median_us(fn, args, n: int) -> float:
-    """Median wall time of fn(*args) in µs over n calls (after one warm-up call)."""
+def block_median_us(times_s, blocks: int = BLOCKS) -> float:
+    """µs of a timing series: the series is cut into `blocks` consecutive blocks and the
+    smallest block median is reported (a slow period of a shared machine inflates the
+    blocks it falls in, not the estimate; one block: the plain median)."""
+    t = np.asarray(times_s, np.float64)
+    k = max(1, min(int(blocks), t.size))
+    return float(min(np.median(b) for b in np.array_split(t, k)) * 1e6)
+
+
+def median_us(fn, args, n: int, blocks: int = BLOCKS) -> float:
+    """Wall time of fn(*args) in µs over n calls (after one warm-up call): the smallest
+    median of `blocks` consecutive blocks of calls (block_median_us)."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     jax.block_until_ready(fn(*args))
@@ -34,7 +48,7 @@ def median_us(fn, args, n: int) -> float:
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times[i] = time.perf_counter() - t
-    return float(np.median(times) * 1e6)
+    return block_median_us(times, blocks)
 
 
 def controller_us(ctrl: Controller, n: int = 1000, device=None) -> float:
@@ -59,10 +73,10 @@ def numpy_controller_us(pol, n: int = 2000) -> float:
 
 def c_controller_us(exp, n: int = 20000) -> float:
     """Median µs of one step of the C controller (learning.export_c) of an export, timed
-    inside C on a fixed measurement (no Python in the measured interval)."""
+    inside C on a fixed measurement (no Python in the measured interval; block_median_us)."""
     from learning.export_c import CController
 
-    return float(np.median(CController(exp).bench_ns(n)) / 1e3)
+    return block_median_us(CController(exp).bench_ns(n) * 1e-9)
 
 
 def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
@@ -76,5 +90,5 @@ def expert_replan_us(expert, command, n: int = 20, device=None) -> float:
         return median_us(fn, (mpc, s, cmd), n)
 
 
-__all__ = ["c_controller_us", "controller_us", "expert_replan_us", "median_us",
+__all__ = ["c_controller_us", "controller_us", "expert_replan_us", "median_us", "block_median_us",
            "numpy_controller_us"]

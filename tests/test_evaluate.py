@@ -276,6 +276,13 @@ def test_end_to_end_step_and_timing(env):
     assert 0 < us < 1e5
 
 
+def test_block_median_ignores_a_slow_period():
+    t = np.r_[np.full(40, 2e-5), np.full(60, 5e-5)]  # the machine slowed after 40 calls
+    assert timing.block_median_us(t, 5) == pytest.approx(20.0)
+    assert timing.block_median_us(t, 1) == pytest.approx(50.0)  # the plain median
+    assert timing.block_median_us(t[:3], 5) == pytest.approx(20.0)  # fewer calls than blocks
+
+
 def test_bad_inputs_raise(env, tmp_path):
     pol, est = predictor("policy"), predictor("estimator")
     with pytest.raises(ValueError, match="unknown gait"):
