@@ -600,7 +600,11 @@ def stage_timing(run: Run, gait: str) -> dict:
                              device="cpu (numpy)", us_per_call=us))
             log(f"{gait}: {rows[-1]['what']}: {us:.1f} us per action")
             # the same export in C (learning/c), as a robot's computer would run it
-            us = timing.c_controller_us(path, 100 * run.scale.timing_calls)
+            try:
+                us = timing.c_controller_us(path, 100 * run.scale.timing_calls)
+            except RuntimeError as e:  # no C compiler here: said, and no C row
+                log(f"{gait}: the C export is not timed: {e}")
+                continue
             rows.append(dict(what=f"{space} policy, {inp} input, C export", gait=gait,
                              device=f"cpu (C, one core, {' '.join(export_c.DEFAULT_FLAGS)})",
                              us_per_call=us))
