@@ -194,17 +194,12 @@ class Run:
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms of a network
         (the policies read the state: the defaults)."""
-        if network == "policy":
-            return {k: TRAIN_DEFAULTS[k] for k in HISTORY_OPTIONS}
-        return dict(n_hist=self.n_hist, hist_pool=self.hist_pool,
-                    start_oversample=self.start_oversample,
-                    start_window_ms=self.start_window_ms)
+        src = TRAIN_DEFAULTS if network == "policy" else vars(self)
+        return {k: src[k] for k in HISTORY_OPTIONS}
 
     def training(self) -> dict:
         """What a work directory's networks were trained with (the train marker)."""
-        return dict(input_noise=self.input_noise, n_hist=self.n_hist, hist_pool=self.hist_pool,
-                    start_oversample=self.start_oversample,
-                    start_window_ms=self.start_window_ms)
+        return dict(input_noise=self.input_noise, **self.history("estimator"))
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from learning.actions import action_dim
 from learning.export import NumpyController
 from learning.export import load as load_export
 from learning.networks import MEAS_DIM
@@ -72,7 +73,7 @@ def pack(exp) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             d.append(int(w.shape[1]))
             weights.append(np.vstack([w, b]).ravel())
         dims.append(d)
-    n_act = 36 if space == "structured" else 12
+    n_act = action_dim(space)
     if dims[0][0] != int(n_hist) * MEAS_DIM + 1 or dims[1][0] != dims[0][-1] + 1 \
             or dims[1][-1] != n_act:
         raise ValueError(f"stage widths do not chain: {dims[0]} then {dims[1]} (want input "
