@@ -162,8 +162,8 @@ def cmd_train(a) -> None:
     except (FileNotFoundError, ValueError) as e:
         _fail(f"--data {' '.join(a.data)}: {e}")
     kw = dict(network=a.network, action_space=a.action_space, epochs=a.epochs, lr=a.lr,
-              batch_size=a.batch_size, n_hist=a.n_hist, hist_pool=a.hist_pool,
-              seed=a.seeds[0], unroll=a.unroll,
+              lr_schedule=a.lr_schedule, batch_size=a.batch_size, n_hist=a.n_hist,
+              hist_pool=a.hist_pool, seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise, start_oversample=a.start_oversample,
               start_window_ms=a.start_window_ms)
     if a.policy_hidden:
@@ -271,6 +271,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int, default=500)
     t.add_argument("--batch-size", type=int, default=64)
     t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
+                   help="cosine: the rate falls from --lr towards 0 over --epochs")
     t.add_argument("--n-hist", type=int, default=10,
                    help="estimator / end_to_end: measurement blocks in the history input")
     t.add_argument("--hist-pool", type=int, default=1,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -72,6 +73,11 @@ class TrainConfig:
     # there (README, Learning) while those steps are a few % of the data.
     start_oversample: int = 1
     start_window_ms: int = 300
+    # learning rate over the run: "constant" (lr throughout, the paper's unstated
+    # default) or "cosine" (lr * (1 + cos(pi e / epochs)) / 2 in epoch e = 0..epochs-1):
+    # the last epochs take small steps, so the final weights are not one noisy Adam
+    # iterate. A resumed cosine run asked for more epochs continues on the new schedule.
+    lr_schedule: str = "constant"
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
@@ -82,6 +88,9 @@ class TrainConfig:
                      "start_oversample", "start_window_ms"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got "
+                             f"{self.lr_schedule!r}")
         if not self.input_noise >= 0:
             raise ValueError(f"TrainConfig.input_noise must be >= 0, got {self.input_noise}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
@@ -101,6 +110,19 @@ class TrainConfig:
     @classmethod
     def from_json(cls, d: dict) -> TrainConfig:
         return cls(**{"state_version": 1, **d})  # runs from before the field: layout 1
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_scale(schedule: str, epoch: int, epochs: int) -> float:
+    """Factor on the learning rate in epoch (0-based) of a run of epochs (TrainConfig
+    .lr_schedule): 1 for "constant"; cosine from 1 at epoch 0 towards 0 at epochs."""
+    if schedule == "constant":
+        return 1.0
+    if schedule == "cosine":
+        return 0.5 * (1.0 + math.cos(math.pi * min(epoch, epochs) / epochs))
+    raise ValueError(f"unknown lr_schedule {schedule!r}, expected one of {LR_SCHEDULES}")
 
 
 class StaleRunError(ValueError):
@@ -221,7 +243,7 @@ def _compiled(static: TrainConfig):
         total = jax.lax.map(chunk, (data.x_test, data.y_test, data.mask)).sum()
         return total / (data.mask.sum() * data.y_test.shape[-1])
 
-    def step(data, state, idx_key):
+    def step(data, scale, state, idx_key):
         idx, key = idx_key
         x = data.x_train[idx]
         if static.input_noise > 0:
@@ -234,23 +256,27 @@ def _compiled(static: TrainConfig):
             return jnp.mean(jnp.abs(pred - data.y_train[idx])), upd["batch_stats"]
         (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        # Adam's step is linear in its rate: scaling it is Adam at lr * scale (1: as is)
+        updates = jax.tree.map(lambda u: u * scale, updates)
         return TrainState(optax.apply_updates(state.params, updates), bs, opt_state), loss
 
-    def epoch(state, seed, epoch_index, data):
+    def epoch(state, seed, epoch_index, scale, data):
         key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
         n, b = data.x_train.shape[0], static.batch_size
         batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
         keys = jax.random.split(jax.random.fold_in(key, 1), n // b)  # input noise only
-        state, losses = jax.lax.scan(functools.partial(step, data), state, (batches, keys),
+        state, losses = jax.lax.scan(functools.partial(step, data, scale), state,
+                                     (batches, keys),
                                      unroll=static.unroll)
         return state, losses.mean(), test_loss(state, data)
 
     return (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(test_loss, in_axes=(0, None))),
-            jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None))))
+            jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None, None))))
 
 
 def _static(config: TrainConfig) -> TrainConfig:
-    return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1, eval_chunk=1)
+    return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1, eval_chunk=1,
+                   lr_schedule="constant")  # the schedule's factor is an argument
 
 
 @dataclass
@@ -370,7 +396,7 @@ def _shard(state, seeds_arr, data, devices=None):
 
 
 def _check_init(config: TrainConfig, seeds, init: TrainResult) -> None:
-    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0)
+    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0, lr_schedule="constant")
             for c in (init.config, config))
     if a != b:
         raise ValueError(f"init_from holds another network ({init.config}); a fine-tune "
@@ -441,7 +467,8 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     curves.setdefault("epoch_s", [])
     for e in range(start, end):
         t_e = time.perf_counter()
-        state, tr, te = epoch_fn(state, seeds_arr, e, data)
+        scale = jnp.float32(lr_scale(config.lr_schedule, e, config.epochs))
+        state, tr, te = epoch_fn(state, seeds_arr, e, scale, data)
         curves["epoch"].append(e + 1)
         curves["train_loss"].append(np.asarray(tr).tolist())  # waits for the epoch
         curves["test_loss"].append(np.asarray(te).tolist())

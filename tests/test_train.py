@@ -228,6 +228,36 @@ def test_input_noise_spares_the_phase(data):
         T.TrainConfig(input_noise=-0.1)
 
 
+def test_cosine_schedule_shrinks_the_last_steps_and_resumes_on_it(data, tmp_path):
+    assert T.lr_scale("constant", 5, 6) == 1.0 and T.lr_scale("cosine", 0, 6) == 1.0
+    assert T.lr_scale("cosine", 3, 6) == pytest.approx(0.5)
+    assert T.lr_scale("cosine", 5, 6) == pytest.approx(0.5 * (1 + np.cos(5 * np.pi / 6)))
+    with pytest.raises(ValueError, match="lr_schedule"):
+        T.TrainConfig(lr_schedule="linear")
+    const, cos = replace(TINY, epochs=6), replace(TINY, epochs=6, lr_schedule="cosine")
+    epoch_fn = T._compiled(T._static(const))[2]
+
+    def params(cfg, name, upto):
+        r = T.train_many(cfg, data, seeds=(0,), out_dir=tmp_path / name, stop_after=upto,
+                         verbose=False)
+        return r.variables["params"]
+    c5 = params(const, "c", 5)
+    n = epoch_fn._cache_size()
+    k5 = params(cos, "k", 5)
+    assert epoch_fn._cache_size() == n  # the schedule is an argument, not a recompile
+    c6, k6 = params(const, "c", 6), params(cos, "k", 6)  # resumed for the 6th epoch
+    # epoch 0 runs at the full rate: the same weights as the constant rate
+    one = T.train_many(cos, data, seeds=(0,), stop_after=1, verbose=False)
+    assert _max_diff(one.variables, T.train_many(const, data, seeds=(0,), stop_after=1,
+                                                 verbose=False).variables) == 0.0
+    # the last epoch's step is about lr_scale(5, 6) = 0.07 of the constant rate's
+    assert _max_diff(k6, k5) < 0.2 * _max_diff(c6, c5), (_max_diff(k6, k5), _max_diff(c6, c5))
+    # resumed on the schedule: the same weights as six epochs in one call
+    full = T.train_many(cos, data, seeds=(0,), verbose=False)
+    assert _max_diff(full.variables["params"], k6) == 0.0
+    assert _max_diff(full.variables["params"], c6) > 1e-3
+
+
 def test_start_oversample_repeats_each_training_rollouts_first_steps(data):
     """start_oversample 3, window 10 of 50 steps: each of the 18 training rollouts gives
     its 50 steps and twice more its first 10; the normalizers and the test split stay
