@@ -46,7 +46,7 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 # learning.train.TrainConfig's defaults of the options a train marker records (a marker
 # from before an option existed was trained with its default)
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
-                      start_window_ms=300)
+                      start_window_ms=300, lr_schedule="constant")
 # the options of the networks that read the measurements (the policies keep the defaults)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms")
 
@@ -127,6 +127,9 @@ def parse(argv=None) -> argparse.Namespace:
                         "(learning.cli train --start-oversample; 1: not, as the paper)")
     p.add_argument("--start-window-ms", type=int, default=300,
                    help="the rollouts' first steps that --start-oversample repeats")
+    p.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
+                   help="every network's learning rate over its epochs (learning.cli train "
+                        "--lr-schedule; constant: as the paper states none)")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -166,6 +169,7 @@ class Run:
         if self.start_oversample < 1 or self.start_window_ms < 1:
             raise ValueError(f"--start-oversample and --start-window-ms must be >= 1, got "
                              f"{args.start_oversample}, {args.start_window_ms}")
+        self.lr_schedule = str(args.lr_schedule)
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -199,7 +203,8 @@ class Run:
 
     def training(self) -> dict:
         """What a work directory's networks were trained with (the train marker)."""
-        return dict(input_noise=self.input_noise, **self.history("estimator"))
+        return dict(input_noise=self.input_noise, **self.history("estimator"),
+                    lr_schedule=self.lr_schedule)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -245,7 +250,8 @@ def stage_train(run: Run, gait: str) -> dict:
     for name, network, space in NETWORKS:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
-                                input_noise=run.noise(network), **run.history(network))
+                                input_noise=run.noise(network), lr_schedule=run.lr_schedule,
+                                **run.history(network))
         log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -341,7 +347,7 @@ def train_args(run: Run, network: str, space: str, data_dir: Path, out: Path) ->
     return ["train", "--data", str(data_dir), "--network", network, "--action-space", space,
             "--epochs", str(s.epochs), "--batch-size", str(s.batch_size),
             "--seeds", str(run.seed), "--unroll", str(s.unroll),
-            "--input-noise", str(run.noise(network)),
+            "--input-noise", str(run.noise(network)), "--lr-schedule", run.lr_schedule,
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]
 

@@ -54,7 +54,8 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     assert {k: getattr(TrainConfig(), k) for k in reproduce.TRAIN_DEFAULTS} == \
         reproduce.TRAIN_DEFAULTS
     run = reproduce.Run(reproduce.parse(["--quick", "--n-hist", "20", "--hist-pool", "10",
-                                         "--start-oversample", "4", "--start-window-ms", "200"]))
+                                         "--start-oversample", "4", "--start-window-ms", "200",
+                                         "--lr-schedule", "cosine"]))
     assert [run.history(net) for _, net, _ in reproduce.NETWORKS] == \
         [dict(n_hist=10, hist_pool=1, start_oversample=1, start_window_ms=300)] * 3 + \
         [dict(n_hist=20, hist_pool=10, start_oversample=4, start_window_ms=200)] * 2
@@ -67,6 +68,7 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
         a = cli.parser().parse_args(reproduce.train_args(run, net, space, tmp_path, tmp_path))
         assert {k: getattr(a, k) for k in run.history(net)} == run.history(net)
         assert a.input_noise == run.noise(net) and a.network == net
+        assert a.lr_schedule == "cosine"
     with pytest.raises(ValueError, match="hist-pool must be >= 1"):
         reproduce.Run(reproduce.parse(["--quick", "--hist-pool", "0"]))
     (tmp_path / "trot").mkdir()
@@ -74,6 +76,9 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     with pytest.raises(SystemExit, match="trained with --n-hist 10, not 20"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--n-hist", "20", "--hist-pool", "10", "--stages", "evaluate"])
+    with pytest.raises(SystemExit, match="trained with --lr-schedule constant, not cosine"):
+        reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
+                        "--lr-schedule", "cosine", "--stages", "evaluate"])
 
 
 def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
