@@ -31,12 +31,23 @@ def _fail(msg: str):
     raise SystemExit(f"error: {msg}")
 
 
-def load_network(path, role: str):
-    """(Predictor, TrainConfig) of the run directory `path`, checked to be a `role`
-    network; SystemExit with what to fix otherwise."""
+def network_spec(spec) -> tuple[Path, int | None]:
+    """(run directory, trained seed or None) of a network argument: DIR, or DIR@SEED for
+    one seed of a run that trained several (`learning.cli train --seeds 1 2`)."""
+    s = str(spec)
+    head, sep, tail = s.rpartition("@")
+    if sep and tail.isdigit() and not Path(s).exists():
+        return Path(head), int(tail)
+    return Path(s), None
+
+
+def load_network(spec, role: str):
+    """(Predictor, TrainConfig) of the run directory `spec` (DIR or DIR@SEED, network_spec),
+    checked to be a `role` network; SystemExit with what to fix otherwise."""
     from learning import train
 
     flag = ROLE_FLAGS[role]
+    path, seed = network_spec(spec)
     try:
         res = train.load(path)
     except FileNotFoundError as e:
@@ -49,15 +60,20 @@ def load_network(path, role: str):
               f"(`python -m learning.cli train ... --out {path}` with a fresh directory).")
     if res.config.network != role:
         _fail(f"{flag} {path} holds a {res.config.network!r} network, not a {role!r} one")
-    return res.predictor(0), res.config
+    if seed is None and len(res.seeds) > 1:
+        _fail(f"{flag} {path} holds the networks of seeds {list(res.seeds)}: name one as "
+              f"{path}@{res.seeds[0]}")
+    if seed is not None and seed not in res.seeds:
+        _fail(f"{flag} {spec}: {path} holds seeds {list(res.seeds)}, not {seed}")
+    return res.predictor(0 if seed is None else res.seeds.index(seed)), res.config
 
 
-def train_epochs(path) -> int:
-    """Epochs trained in the run directory `path` (its latest checkpoint: one is written at
-    the last epoch), recorded beside evaluation rows."""
+def train_epochs(spec) -> int:
+    """Epochs trained in the run directory `spec` (DIR or DIR@SEED; its latest checkpoint:
+    one is written at the last epoch), recorded beside evaluation rows."""
     from learning import train
 
-    return int(train.read_run(path).step or 0)
+    return int(train.read_run(network_spec(spec)[0]).step or 0)
 
 
 def build_controllers(env, gait: str, policy=None, estimator=None, end_to_end=None,
@@ -212,7 +228,7 @@ def cmd_evaluate(a) -> None:
         dict(gait=a.gait, action_space="nmpc", input="expert", **run, **res["expert"])]
     nets = [(role, p) for role, p in (("policy", a.policy), ("estimator", a.estimator),
                                       ("end_to_end", a.end_to_end)) if p]
-    runs = {role: train.read_run(p) for role, p in nets}  # their latest checkpoints
+    runs = {role: train.read_run(network_spec(p)[0]) for role, p in nets}  # latest checkpoints
     trained = {role: int(r.step or 0) for role, r in runs.items()}
     run |= dict(networks={role: str(p) for role, p in nets},
                 train_input_noise={role: float(r.config.input_noise) for role, r in runs.items()})
@@ -296,9 +312,10 @@ def parser() -> argparse.ArgumentParser:
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("evaluate", help="closed-loop evaluation against the expert")
     e.add_argument("--gait", default="trot")
-    e.add_argument("--policy", default=None)
-    e.add_argument("--estimator", default=None)
-    e.add_argument("--end-to-end", default=None)
+    seed_help = "run directory of learning.cli train; DIR@SEED: that seed of a run of several"
+    e.add_argument("--policy", default=None, help=seed_help)
+    e.add_argument("--estimator", default=None, help=seed_help)
+    e.add_argument("--end-to-end", default=None, help=seed_help)
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seconds", type=float, default=10.0)
     e.add_argument("--scale", type=float, default=1.0, help="x the collection scales")

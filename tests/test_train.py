@@ -322,3 +322,23 @@ def test_fine_tune_starts_from_the_run_it_names(data, tmp_path):
     with pytest.raises(ValueError, match="another network"):
         T.train_many(replace(ft_cfg, network="estimator"), agg, groups=[20, 10],
                      init_from=tmp_path / "base", verbose=False)
+
+
+def test_the_cli_loads_one_named_seed_of_a_multi_seed_run(data, tmp_path):
+    from learning import cli
+
+    out = tmp_path / "two"
+    r = T.train_many(replace(TINY, epochs=1), data, seeds=(3, 5), out_dir=out, verbose=False)
+    with pytest.raises(SystemExit, match=r"seeds \[3, 5\]: name one as .*two@3"):
+        cli.load_network(out, "policy")
+    pred, cfg = cli.load_network(f"{out}@5", "policy")
+    x = T.inputs_targets(TINY, data)[0][0, :4]
+    np.testing.assert_array_equal(np.asarray(networks.apply(pred, x)),
+                                  np.asarray(networks.apply(r.predictor(1), x)))
+    assert cfg.network == "policy" and cli.train_epochs(f"{out}@5") == 1
+    with pytest.raises(SystemExit, match="holds seeds \\[3, 5\\], not 4"):
+        cli.load_network(f"{out}@4", "policy")
+    odd = tmp_path / "run@7"  # a directory whose name has an @: the whole name
+    odd.mkdir()
+    assert cli.network_spec(odd) == (odd, None)
+    assert cli.network_spec(f"{out}@5") == (out, 5)
