@@ -266,8 +266,7 @@ def _compiled(static: TrainConfig):
         batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
         keys = jax.random.split(jax.random.fold_in(key, 1), n // b)  # input noise only
         state, losses = jax.lax.scan(functools.partial(step, data, scale), state,
-                                     (batches, keys),
-                                     unroll=static.unroll)
+                                     (batches, keys), unroll=static.unroll)
         return state, losses.mean(), test_loss(state, data)
 
     return (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(test_loss, in_axes=(0, None))),
