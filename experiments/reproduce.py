@@ -3,6 +3,11 @@
     python -m experiments.reproduce                 # paper scale (a GPU), all gaits
     python -m experiments.reproduce --quick         # 2-core CPU, trot, small sizes
     python -m experiments.reproduce --gaits trot --stages collect train
+    python -m experiments.reproduce --epochs 60 jump=200 --input-noise 1.0 trot=0.1
+
+--epochs, --input-noise and --lr-schedule take one value for every gait and GAIT=VALUE
+items for one gait each (the recipes that reached the 95% on a 2-core CPU differ: trot
+wants input noise 0.1, jump 1.0 and more epochs).
 
 Stages, per gait, in order (each resumable; a finished stage is kept and skipped):
   collect   expert data from perturbed starts (learning.collect) -> WORK/GAIT/data
@@ -49,6 +54,55 @@ TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=
                       start_window_ms=300, lr_schedule="constant")
 # the options of the networks that read the measurements (the policies keep the defaults)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms")
+# learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def per_gait(items, flag: str, convert, default) -> dict:
+    """An option's values: `V` for every gait, `GAIT=V` for one -> {None: V, GAIT: V}
+    (None holds the value of the gaits not named). Unknown gaits and bad values raise
+    ValueError naming the option."""
+    from centroidal.gaits import get_gait
+
+    out, seen = {None: default}, set()
+    for item in items or ():
+        gait, sep, text = str(item).rpartition("=")
+        if sep:
+            try:
+                get_gait(gait)
+            except (KeyError, ValueError) as e:
+                raise ValueError(f"{flag} {item}: {e}") from None
+        try:
+            value = convert(text)
+        except ValueError as e:
+            raise ValueError(f"{flag} {item}: {e}") from None
+        key = gait if sep else None
+        if key in seen:
+            raise ValueError(f"{flag} {' '.join(map(str, items))}: "
+                             f"{gait if sep else 'every gait'}'s value given twice")
+        seen.add(key)
+        out[key] = value
+    return out
+
+
+def _epochs(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise ValueError(f"epochs must be >= 1, got {n}")
+    return n
+
+
+def _noise(text: str) -> float:
+    x = float(text)
+    if not x >= 0:  # NaN too
+        raise ValueError(f"input noise must be >= 0, got {text}")
+    return x
+
+
+def _schedule(text: str) -> str:
+    if text not in LR_SCHEDULES:
+        raise ValueError(f"unknown learning-rate schedule {text!r}; one of {LR_SCHEDULES}")
+    return text
 
 
 @dataclass(frozen=True)
@@ -105,16 +159,18 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--redo", nargs="*", default=[], choices=STAGES,
                    help="rerun these stages even if their markers exist")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=None, help="override the training epochs")
+    p.add_argument("--epochs", nargs="+", default=None, metavar="[GAIT=]N",
+                   help="override the training epochs: N for every gait, GAIT=N for one")
     p.add_argument("--train-procs", type=int, default=1,
                    help="train this many networks side by side in processes (a GPU: 5)")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
-    p.add_argument("--input-noise", type=float, default=0.0,
+    p.add_argument("--input-noise", nargs="+", default=["0.0"], metavar="[GAIT=]X",
                    help="Gaussian noise on the policies' normalized inputs while training, in "
                         "data stds (learning.cli train --input-noise; not in the paper, whose "
-                        "training is 0): robustness to the estimator's errors. A work "
-                        "directory holds one value: use another --work for another")
+                        "training is 0): robustness to the estimator's errors; X for every gait, "
+                        "GAIT=X for one. A work directory holds the value it was trained "
+                        "with: use another --work for another")
     p.add_argument("--n-hist", type=int, default=10,
                    help="measurement blocks in the estimator's and the end-to-end network's "
                         "history input (the paper: 10)")
@@ -127,9 +183,11 @@ def parse(argv=None) -> argparse.Namespace:
                         "(learning.cli train --start-oversample; 1: not, as the paper)")
     p.add_argument("--start-window-ms", type=int, default=300,
                    help="the rollouts' first steps that --start-oversample repeats")
-    p.add_argument("--lr-schedule", default="constant", choices=["constant", "cosine"],
+    p.add_argument("--lr-schedule", nargs="+", default=["constant"],
+                   metavar="[GAIT=]{constant,cosine}",
                    help="every network's learning rate over its epochs (learning.cli train "
-                        "--lr-schedule; constant: as the paper states none)")
+                        "--lr-schedule; constant: as the paper states none); one for every "
+                        "gait, GAIT=NAME for one")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -143,8 +201,7 @@ class Run:
     def __init__(self, args):
         self.quick = args.quick
         self.scale = QUICK if args.quick else PAPER
-        if args.epochs is not None:
-            self.scale = replace(self.scale, epochs=args.epochs)
+        self._epochs = per_gait(args.epochs, "--epochs", _epochs, self.scale.epochs)
         if args.episodes is not None:
             self.scale = replace(self.scale, eval_episodes=args.episodes)
         self.gaits = args.gaits or (["trot"] if args.quick else ["trot", "jump", "bound"])
@@ -157,9 +214,7 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
-        self.input_noise = float(args.input_noise)
-        if not self.input_noise >= 0:
-            raise ValueError(f"--input-noise must be >= 0, got {args.input_noise}")
+        self._input_noise = per_gait(args.input_noise, "--input-noise", _noise, 0.0)
         self.n_hist, self.hist_pool = int(args.n_hist), int(args.hist_pool)
         if self.n_hist < 1 or self.hist_pool < 1:
             raise ValueError(f"--n-hist and --hist-pool must be >= 1, got {args.n_hist}, "
@@ -169,7 +224,7 @@ class Run:
         if self.start_oversample < 1 or self.start_window_ms < 1:
             raise ValueError(f"--start-oversample and --start-window-ms must be >= 1, got "
                              f"{args.start_oversample}, {args.start_window_ms}")
-        self.lr_schedule = str(args.lr_schedule)
+        self._lr_schedule = per_gait(args.lr_schedule, "--lr-schedule", _schedule, "constant")
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -190,10 +245,18 @@ class Run:
         except json.JSONDecodeError:
             return None  # a damaged marker: redo the stage
 
-    def noise(self, network: str) -> float:
-        """Training input noise of a network: the policies get --input-noise (the
-        estimator and the end-to-end network learn from the measurements, as in the paper)."""
-        return self.input_noise if network == "policy" else 0.0
+    def epochs(self, gait: str) -> int:
+        return self._epochs.get(gait, self._epochs[None])
+
+    def lr_schedule(self, gait: str) -> str:
+        return self._lr_schedule.get(gait, self._lr_schedule[None])
+
+    def noise(self, network: str, gait: str) -> float:
+        """Training input noise of a network on a gait: the policies get --input-noise
+        (the estimator and the end-to-end network learn from the measurements, as in the
+        paper)."""
+        return self._input_noise.get(gait, self._input_noise[None]) if network == "policy" \
+            else 0.0
 
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms of a network
@@ -201,10 +264,10 @@ class Run:
         src = TRAIN_DEFAULTS if network == "policy" else vars(self)
         return {k: src[k] for k in HISTORY_OPTIONS}
 
-    def training(self) -> dict:
-        """What a work directory's networks were trained with (the train marker)."""
-        return dict(input_noise=self.input_noise, **self.history("estimator"),
-                    lr_schedule=self.lr_schedule)
+    def training(self, gait: str) -> dict:
+        """What a gait's networks were trained with (its train marker)."""
+        return dict(input_noise=self.noise("policy", gait), **self.history("estimator"),
+                    lr_schedule=self.lr_schedule(gait))
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -240,7 +303,7 @@ def stage_collect(run: Run, gait: str) -> dict:
 def stage_train(run: Run, gait: str) -> dict:
     from learning import store, train
 
-    s = run.scale
+    s, epochs = run.scale, run.epochs(gait)
     data_dir, nets = run.gait_dir(gait) / "data", run.gait_dir(gait) / "nets"
     arrays = store.load(data_dir)
     t_stage = time.perf_counter()
@@ -248,14 +311,14 @@ def stage_train(run: Run, gait: str) -> dict:
         _train_in_processes(run, gait, data_dir, nets)
     out, times = {}, []
     for name, network, space in NETWORKS:
-        cfg = train.TrainConfig(network=network, action_space=space, epochs=s.epochs,
+        cfg = train.TrainConfig(network=network, action_space=space, epochs=epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
-                                input_noise=run.noise(network), lr_schedule=run.lr_schedule,
-                                **run.history(network))
-        log(f"{gait}: train {name} ({s.epochs} epochs, batch {s.batch_size})")
+                                input_noise=run.noise(network, gait),
+                                lr_schedule=run.lr_schedule(gait), **run.history(network))
+        log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
-                               log_every=max(1, s.epochs // 10))
+                               log_every=max(1, epochs // 10))
         wall = time.perf_counter() - t0
         # training time from the per-epoch wall times, so a run resumed over several
         # calls still counts every epoch once (plus one compile per call); a run
@@ -272,7 +335,7 @@ def stage_train(run: Run, gait: str) -> dict:
     total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
-                **run.training(), wall_this_call=time.perf_counter() - t_stage)
+                **run.training(gait), wall_this_call=time.perf_counter() - t_stage)
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -341,13 +404,16 @@ def _log_lines(path: Path) -> list[str]:
     return path.read_text(errors="replace").splitlines() if path.exists() else []
 
 
-def train_args(run: Run, network: str, space: str, data_dir: Path, out: Path) -> list[str]:
-    """`learning.cli` arguments that train one network as stage_train does in-process."""
+def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
+               out: Path) -> list[str]:
+    """`learning.cli` arguments that train one network of a gait as stage_train does
+    in-process."""
     s = run.scale
     return ["train", "--data", str(data_dir), "--network", network, "--action-space", space,
-            "--epochs", str(s.epochs), "--batch-size", str(s.batch_size),
+            "--epochs", str(run.epochs(gait)), "--batch-size", str(s.batch_size),
             "--seeds", str(run.seed), "--unroll", str(s.unroll),
-            "--input-noise", str(run.noise(network)), "--lr-schedule", run.lr_schedule,
+            "--input-noise", str(run.noise(network, gait)),
+            "--lr-schedule", run.lr_schedule(gait),
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]
 
@@ -359,7 +425,7 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
     while todo or running:
         while todo and len(running) < run.train_procs:
             name, network, space = todo.pop(0)
-            cmd = [sys.executable, "-m", "learning.cli", *train_args(run, network, space,
+            cmd = [sys.executable, "-m", "learning.cli", *train_args(run, gait, network, space,
                                                                       data_dir, nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
@@ -443,7 +509,8 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
                  seconds=cfg.seconds, **res["expert"])]
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
-                  train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy"),
+                  train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy",
+                                              gait),
                   **res[f"{a}/{i}"], **history_fields(c)) for (a, i), c in ctrls.items()]
     # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
     traces = {}
@@ -654,7 +721,7 @@ def write_results(run: Run) -> None:
                                                      test_loss=n["test_loss"]))
                 tables["train_time"].append(dict(gait=g, network="all five", device=info["device"],
                                                  seconds=round(info["seconds"], 1),
-                                                 epochs=run.scale.epochs,
+                                                 epochs=run.epochs(g),
                                                  samples=info["samples"]))
     for name, rows in tables.items():
         if rows:
@@ -679,7 +746,7 @@ def main(argv=None) -> None:
     t_all = time.perf_counter()
     for g in run.gaits:
         trained = run.done(g, "train")  # the later stages use its networks
-        for key, want in run.training().items() if trained is not None else ():
+        for key, want in run.training(g).items() if trained is not None else ():
             had = type(want)(trained.get(key, TRAIN_DEFAULTS[key]))  # markers from before
             if had != want:
                 flag = "--" + key.replace("_", "-")

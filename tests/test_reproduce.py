@@ -37,7 +37,8 @@ def test_report_dagger_section_reads_the_reproductions_run_only():
 
 def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_path):
     run = reproduce.Run(reproduce.parse(["--quick", "--input-noise", "0.6"]))
-    assert [run.noise(net) for _, net, _ in reproduce.NETWORKS] == [0.6, 0.6, 0.6, 0.0, 0.0]
+    assert [run.noise(net, "trot") for _, net, _ in reproduce.NETWORKS] == \
+        [0.6, 0.6, 0.6, 0.0, 0.0]
     with pytest.raises(ValueError, match="input-noise"):
         reproduce.Run(reproduce.parse(["--quick", "--input-noise", "-1"]))
     # networks of another noise in the work directory: refused before any stage runs
@@ -65,9 +66,10 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
 
     for _, net, space in reproduce.NETWORKS:  # every network's options are valid, and a
         TrainConfig(network=net, action_space=space, **run.history(net))  # process gets them
-        a = cli.parser().parse_args(reproduce.train_args(run, net, space, tmp_path, tmp_path))
+        a = cli.parser().parse_args(reproduce.train_args(run, "trot", net, space, tmp_path,
+                                                         tmp_path))
         assert {k: getattr(a, k) for k in run.history(net)} == run.history(net)
-        assert a.input_noise == run.noise(net) and a.network == net
+        assert a.input_noise == run.noise(net, "trot") and a.network == net
         assert a.lr_schedule == "cosine"
     with pytest.raises(ValueError, match="hist-pool must be >= 1"):
         reproduce.Run(reproduce.parse(["--quick", "--hist-pool", "0"]))
@@ -79,6 +81,47 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     with pytest.raises(SystemExit, match="trained with --lr-schedule constant, not cosine"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--lr-schedule", "cosine", "--stages", "evaluate"])
+
+
+def test_epochs_noise_and_schedule_per_gait(tmp_path):
+    """One value for every gait and GAIT=VALUE items for one each: the training processes,
+    the train markers and the refusal of a work directory trained otherwise all go by
+    the gait's own value."""
+    from learning import cli
+
+    run = reproduce.Run(reproduce.parse([
+        "--gaits", "trot", "jump", "bound", "--work", str(tmp_path), "--epochs", "60",
+        "jump=200", "--input-noise", "trot=0.1", "1.0", "--lr-schedule", "jump=cosine"]))
+    want = {"trot": (60, 0.1, "constant"), "jump": (200, 1.0, "cosine"),
+            "bound": (60, 1.0, "constant")}
+    for g, (epochs, noise, sched) in want.items():
+        assert (run.epochs(g), run.noise("policy", g), run.lr_schedule(g)) == want[g]
+        assert run.noise("estimator", g) == 0.0
+        assert run.training(g)["input_noise"] == noise and \
+            run.training(g)["lr_schedule"] == sched
+        a = cli.parser().parse_args(reproduce.train_args(run, g, "policy", "pd", tmp_path,
+                                                         tmp_path))
+        assert (a.epochs, a.input_noise, a.lr_schedule) == want[g]
+    paper = reproduce.Run(reproduce.parse(["--input-noise", "bound=0.5"]))
+    assert paper.epochs("jump") == reproduce.PAPER.epochs and paper.noise("policy", "trot") == 0
+    assert paper.noise("policy", "bound") == 0.5 and paper.lr_schedule("trot") == "constant"
+    for bad, msg in ((["--epochs", "0"], "--epochs 0: epochs must be >= 1"),
+                     (["--epochs", "hop=20"], "--epochs hop=20: unknown gait 'hop'"),
+                     (["--epochs", "jump=2.5"], "--epochs jump=2.5: invalid literal"),
+                     (["--input-noise", "trot=nan"], "input noise must be >= 0"),
+                     (["--lr-schedule", "step"], "unknown learning-rate schedule 'step'"),
+                     (["--input-noise", "trot=0.1", "trot=0.2"], "trot's value given twice"),
+                     (["--epochs", "60", "70"], "every gait's value given twice")):
+        with pytest.raises(ValueError, match=msg):
+            reproduce.Run(reproduce.parse(["--quick", *bad]))
+    # a gait's networks trained with another value: refused for that gait, by its name
+    (tmp_path / "jump").mkdir()
+    (tmp_path / "jump" / "train.json").write_text(json.dumps({"input_noise": 1.0}))
+    with pytest.raises(SystemExit, match="jump holds networks trained with --lr-schedule "
+                                         "constant, not cosine"):
+        reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
+                        str(tmp_path / "r"), "--input-noise", "1.0", "trot=0.1",
+                        "--lr-schedule", "jump=cosine", "--stages", "evaluate"])
 
 
 def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
