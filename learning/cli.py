@@ -199,6 +199,25 @@ def cmd_train(a) -> None:
                       else None}))
 
 
+def cmd_precise_bn(a) -> None:
+    from learning import store, train
+
+    try:  # the run first: a wrong name fails before the dataset loads
+        train.read_run(a.run)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(f"--run {a.run}: {e}")
+    try:
+        arrays, groups = store.load_aggregate(a.data)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(f"--data {' '.join(a.data)}: {e}")
+    try:
+        rec = train.write_precise_batch_stats(a.run, a.out, arrays, groups, a.input_noise,
+                                              a.seed)
+    except (FileNotFoundError, FileExistsError, ValueError) as e:
+        _fail(str(e))
+    print(json.dumps({"out": str(a.out), **rec}))
+
+
 def cmd_evaluate(a) -> None:
     from experiments.results_io import device_name, meta
     from learning import evaluate as E
@@ -310,6 +329,16 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", default=None,
                    help="run directory to fine-tune (its weights and normalizers)")
     t.set_defaults(fn=cmd_train)
+    b = sub.add_parser("precise-bn", help="a copy of a trained run with its batch-norm "
+                       "statistics recomputed over the whole training split")
+    b.add_argument("--run", required=True, help="run directory of learning.cli train")
+    b.add_argument("--data", required=True, nargs="+", help="the dataset(s) it was trained on")
+    b.add_argument("--out", required=True, help="the new run directory (must not exist)")
+    b.add_argument("--input-noise", type=float, default=None,
+                   help="input noise of the passes, in data stds (default: the run's own, "
+                        "the inputs as its layers saw them in training)")
+    b.add_argument("--seed", type=int, default=0, help="minibatch order and noise")
+    b.set_defaults(fn=cmd_precise_bn)
     e = sub.add_parser("evaluate", help="closed-loop evaluation against the expert")
     e.add_argument("--gait", default="trot")
     seed_help = "run directory of learning.cli train; DIR@SEED: that seed of a run of several"

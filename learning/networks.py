@@ -67,12 +67,14 @@ class EndToEnd(nn.Module):
     policy_hidden: tuple[int, ...]
     out_dim: int
     latent_dim: int = STATE_DIM
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        latent = MLP(self.estimator_hidden, self.latent_dim, name="estimator")(x, train)
+        m = self.bn_momentum
+        latent = MLP(self.estimator_hidden, self.latent_dim, m, name="estimator")(x, train)
         z = jnp.concatenate([latent, x[..., -1:]], axis=-1)
-        return MLP(self.policy_hidden, self.out_dim, name="policy")(z, train)
+        return MLP(self.policy_hidden, self.out_dim, m, name="policy")(z, train)
 
 
 def make_network(name: str, action_space: str = "pd", n_hist: int = 10,

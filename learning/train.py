@@ -21,6 +21,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -445,6 +446,8 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
     if run is not None:
         state, curves = _restore(run, state)
         start = run.step
+        if config.epochs > start:  # trained on: the running statistics again
+            curves.pop("precise_bn", None)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         meta = {"config": config.to_json(), "seeds": list(seeds)}
@@ -510,6 +513,86 @@ def load(out_dir) -> TrainResult:
     state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
+
+
+def precise_batch_stats(result: TrainResult, arrays: dict, groups=None,
+                        input_noise: float | None = None, seed: int = 0) -> TrainResult:
+    """The result with its batch-norm running statistics recomputed over the whole
+    training split ("precise BN"): the mean over every training minibatch (the config's
+    batch size, one shuffled pass) of the batch mean and variance that training mode
+    normalizes with, instead of the running average (momentum 0.9: about the last ten
+    minibatches) that training left. The weights are unchanged. input_noise: the input
+    noise of those passes in data stds (default the config's, i.e. the inputs as the
+    layers saw them in training; 0 for clean inputs); the phase stays exact."""
+    cfg = result.config
+    noise = cfg.input_noise if input_noise is None else float(input_noise)
+    if not noise >= 0:
+        raise ValueError(f"input_noise must be >= 0, got {input_noise}")
+    data = prepare(cfg, arrays, (result.in_norm, result.out_norm), groups)[0]
+    net = cfg.network_module()[0].clone(bn_momentum=0.0)  # running stats = this batch's
+    n, b = data.x_train.shape[0], cfg.batch_size
+    key = jax.random.PRNGKey(seed)
+    batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
+    keys = jax.random.split(jax.random.fold_in(key, 1), n // b)
+
+    @jax.jit
+    @functools.partial(jax.vmap, in_axes=(0, None))
+    def stats(v, x_train):
+        def one(total, idx_key):
+            idx, k = idx_key
+            x = x_train[idx]
+            if noise > 0:
+                x = x + (noise * jax.random.normal(k, x.shape, x.dtype)).at[:, -1].set(0.0)
+            _, upd = net.apply(v, x, train=True, mutable=["batch_stats"])
+            return jax.tree.map(jnp.add, total, upd["batch_stats"]), None
+        zero = jax.tree.map(jnp.zeros_like, v["batch_stats"])
+        total, _ = jax.lax.scan(one, zero, (batches, keys))
+        return jax.tree.map(lambda a: a / batches.shape[0], total)
+
+    bs = stats(result.variables, data.x_train)
+    return replace(result, variables={**result.variables, "batch_stats": bs})
+
+
+def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
+                              input_noise: float | None = None, seed: int = 0) -> dict:
+    """A copy of the run src_dir at its latest epoch with precise batch statistics
+    (precise_batch_stats) into the new run directory out_dir, written whole or not at
+    all (a temporary directory renamed); loads, evaluates and resumes like any run. Its
+    config.json records the source and the input noise ("precise_bn"), its curves.json
+    the test loss before and after. Returns that record."""
+    src, out = Path(src_dir), Path(out_dir)
+    if out.exists():
+        raise FileExistsError(f"{out} exists; precise batch statistics go into a new run "
+                              "directory")
+    res = load(src)
+    run = read_run(src)
+    init = _compiled(_static(run.config))[0]
+    state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
+    new = precise_batch_stats(res, arrays, groups, input_noise, seed)
+    rec = {"from": str(src), "epoch": run.step,
+           "input_noise": run.config.input_noise if input_noise is None else float(input_noise),
+           "seed": int(seed), "test_loss_before": held_out_loss(res, arrays, groups).tolist(),
+           "test_loss_after": held_out_loss(new, arrays, groups).tolist()}
+    tmp = out.with_name(out.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)  # a copy interrupted before: never renamed, so never used
+    tmp.mkdir(parents=True)
+    meta = json.loads((src / "config.json").read_text())
+    _write_json(tmp / "config.json", {**meta, "precise_bn": rec})
+    shutil.copy2(src / "normalizers.json", tmp / "normalizers.json")
+    _save(_manager(tmp), tmp, run.step,
+          state.replace(batch_stats=new.variables["batch_stats"]),
+          {**curves, "precise_bn": rec})
+    os.replace(tmp, out)
+    return rec
+
+
+def held_out_loss(result: TrainResult, arrays: dict, groups=None) -> np.ndarray:
+    """L1 test loss (normalized outputs) of every seed of a result, on its test split."""
+    data = prepare(result.config, arrays, (result.in_norm, result.out_norm), groups)[0]
+    fn = _compiled(_static(result.config))[1]
+    return np.asarray(fn(TrainState(result.variables["params"],
+                                    result.variables["batch_stats"], None), data))
 
 
 def save_curves(result: TrainResult, path) -> None:

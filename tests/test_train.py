@@ -342,3 +342,55 @@ def test_the_cli_loads_one_named_seed_of_a_multi_seed_run(data, tmp_path):
     odd.mkdir()
     assert cli.network_spec(odd) == (odd, None)
     assert cli.network_spec(f"{out}@5") == (out, 5)
+
+
+def test_precise_batch_stats_average_the_training_batches_and_copy_the_run(data, tmp_path):
+    from learning import cli
+
+    cfg = replace(TINY, epochs=2, input_noise=0.5)
+    src = tmp_path / "src"
+    r = T.train(cfg, data, src, verbose=False)
+    p = T.precise_batch_stats(r, data, input_noise=0.0, seed=4)
+    # the weights stay; the statistics are a function of them only (not of those left)
+    assert _max_diff(p.variables["params"], r.variables["params"]) == 0
+    junk = jax.tree.map(lambda a: a + 7.0, r.variables["batch_stats"])
+    q = T.precise_batch_stats(replace(r, variables={**r.variables, "batch_stats": junk}),
+                              data, input_noise=0.0, seed=4)
+    assert _max_diff(q.variables["batch_stats"], p.variables["batch_stats"]) < 1e-6
+    # layer 0: the mean over the shuffled minibatches of each one's mean and variance
+    d = T.prepare(cfg, data, (r.in_norm, r.out_norm))[0]
+    n, b = d.x_train.shape[0], cfg.batch_size
+    idx = np.asarray(jax.random.permutation(jax.random.PRNGKey(4), n))[: n // b * b]
+    w0 = np.asarray(r.variables["params"]["dense_0"]["kernel"][0], np.float64)
+    h = (np.asarray(d.x_train, np.float64)[idx] @ w0).reshape(n // b, b, -1)
+    bn0 = jax.tree.map(lambda a: np.asarray(a[0]), p.variables["batch_stats"]["bn_0"])
+    np.testing.assert_allclose(bn0["mean"], h.mean((0, 1)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(bn0["var"], h.var(1).mean(0), rtol=1e-4, atol=1e-5)
+    # with the run's own input noise (the default) the first layer sees a wider input
+    noisy = T.precise_batch_stats(r, data, seed=4).variables["batch_stats"]["bn_0"]["var"]
+    assert (np.asarray(noisy[0]) > bn0["var"]).mean() > 0.9
+    # the copy: a new run directory that loads, evaluates and records what it is
+    out = tmp_path / "precise"
+    rec = T.write_precise_batch_stats(src, out, data, input_noise=0.0, seed=4)
+    assert rec["input_noise"] == 0.0 and rec["epoch"] == 2 and rec["from"] == str(src)
+    back = T.load(out)
+    assert _max_diff(back.variables, p.variables) == 0 and back.epoch == 2
+    np.testing.assert_allclose(T.held_out_loss(back, data), rec["test_loss_after"], rtol=1e-6)
+    np.testing.assert_allclose(rec["test_loss_before"], r.curves["test_loss"][-1], rtol=1e-5)
+    assert json.loads((out / "config.json").read_text())["precise_bn"] == rec
+    assert not (tmp_path / "precise.tmp").exists()
+    with pytest.raises(FileExistsError, match="new run directory"):
+        T.write_precise_batch_stats(src, out, data)
+    with pytest.raises(SystemExit, match="no such training run"):
+        cli.main(["precise-bn", "--run", str(tmp_path / "none"), "--data", str(tmp_path),
+                  "--out", str(tmp_path / "x")])
+    # the end-to-end network's two MLPs get momentum 0 too (else the junk would leak in)
+    e2e = T.train(replace(TINY, network="end_to_end", epochs=1), data, verbose=False)
+    junk = jax.tree.map(lambda a: a + 7.0, e2e.variables["batch_stats"])
+    a, b = (T.precise_batch_stats(replace(e2e, variables={**e2e.variables, "batch_stats": s}),
+                                  data).variables["batch_stats"]
+            for s in (e2e.variables["batch_stats"], junk))
+    assert set(a) == {"estimator", "policy"} and _max_diff(a, b) < 1e-6
+    # trained on from the copy: the running statistics again, and the record goes
+    T.train(replace(cfg, epochs=3), data, out, verbose=False)
+    assert "precise_bn" not in json.loads((out / "curves.json").read_text())
