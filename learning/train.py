@@ -498,12 +498,23 @@ def train(config: TrainConfig, arrays: dict, out_dir=None, **kw) -> TrainResult:
     return train_many(config, arrays, (config.seed,), out_dir, **kw)
 
 
-def load(out_dir) -> TrainResult:
-    """The latest checkpoint of a training run directory (FileNotFoundError if there is
-    none, ValueError if it is corrupt)."""
+def saved_epochs(out_dir) -> list[int]:
+    """The epochs of a run directory's checkpoints (the last two are kept)."""
+    d = Path(out_dir)
+    return sorted(_manager(d).all_steps()) if (d / "ckpt").is_dir() else []
+
+
+def load(out_dir, epoch: int | None = None) -> TrainResult:
+    """The latest checkpoint of a training run directory, or that of `epoch` (one of
+    saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt."""
     run = read_run(out_dir)
     if run.step is None:
         raise FileNotFoundError(f"{out_dir}: no checkpoint saved yet")
+    if epoch is not None:
+        if int(epoch) not in saved_epochs(out_dir):
+            raise FileNotFoundError(f"{out_dir}: no checkpoint of epoch {epoch}; saved: "
+                                    f"{saved_epochs(out_dir)}")
+        run.step = int(epoch)
     if run.config.state_version != STATE_VERSION:
         raise StaleRunError(f"{out_dir}: trained on states of layout version "
                             f"{run.config.state_version}, the environment's is {STATE_VERSION} "
@@ -515,20 +526,24 @@ def load(out_dir) -> TrainResult:
     return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
 
 
-def precise_batch_stats(result: TrainResult, arrays: dict, groups=None,
-                        input_noise: float | None = None, seed: int = 0) -> TrainResult:
+def precise_batch_stats(result: TrainResult, arrays: dict | None, groups=None,
+                        input_noise: float | None = None, seed: int = 0,
+                        data: Data | None = None) -> TrainResult:
     """The result with its batch-norm running statistics recomputed over the whole
     training split ("precise BN"): the mean over every training minibatch (the config's
     batch size, one shuffled pass) of the batch mean and variance that training mode
     normalizes with, instead of the running average (momentum 0.9: about the last ten
     minibatches) that training left. The weights are unchanged. input_noise: the input
     noise of those passes in data stds (default the config's, i.e. the inputs as the
-    layers saw them in training; 0 for clean inputs); the phase stays exact."""
+    layers saw them in training; 0 for clean inputs); the phase stays exact. data: the
+    result's prepared arrays (prepare with its normalizers) instead of arrays, to prepare
+    them once for several calls."""
     cfg = result.config
     noise = cfg.input_noise if input_noise is None else float(input_noise)
     if not noise >= 0:
         raise ValueError(f"input_noise must be >= 0, got {input_noise}")
-    data = prepare(cfg, arrays, (result.in_norm, result.out_norm), groups)[0]
+    if data is None:
+        data = prepare(cfg, arrays, (result.in_norm, result.out_norm), groups)[0]
     net = cfg.network_module()[0].clone(bn_momentum=0.0)  # running stats = this batch's
     n, b = data.x_train.shape[0], cfg.batch_size
     key = jax.random.PRNGKey(seed)
@@ -587,9 +602,12 @@ def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
     return rec
 
 
-def held_out_loss(result: TrainResult, arrays: dict, groups=None) -> np.ndarray:
-    """L1 test loss (normalized outputs) of every seed of a result, on its test split."""
-    data = prepare(result.config, arrays, (result.in_norm, result.out_norm), groups)[0]
+def held_out_loss(result: TrainResult, arrays: dict | None, groups=None,
+                  data: Data | None = None) -> np.ndarray:
+    """L1 test loss (normalized outputs) of every seed of a result, on its test split
+    (data: as for precise_batch_stats)."""
+    if data is None:
+        data = prepare(result.config, arrays, (result.in_norm, result.out_norm), groups)[0]
     fn = _compiled(_static(result.config))[1]
     return np.asarray(fn(TrainState(result.variables["params"],
                                     result.variables["batch_stats"], None), data))

@@ -350,6 +350,9 @@ def test_precise_batch_stats_average_the_training_batches_and_copy_the_run(data,
     cfg = replace(TINY, epochs=2, input_noise=0.5)
     src = tmp_path / "src"
     r = T.train(cfg, data, src, verbose=False)
+    assert T.saved_epochs(src) == [2] and T.load(src, 2).epoch == 2
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint of epoch 1; saved: \[2\]"):
+        T.load(src, 1)
     p = T.precise_batch_stats(r, data, input_noise=0.0, seed=4)
     # the weights stay; the statistics are a function of them only (not of those left)
     assert _max_diff(p.variables["params"], r.variables["params"]) == 0
