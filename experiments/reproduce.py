@@ -51,7 +51,7 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 # learning.train.TrainConfig's defaults of the options a train marker records (a marker
 # from before an option existed was trained with its default)
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
-                      start_window_ms=300, lr_schedule="constant")
+                      start_window_ms=300, lr_schedule="constant", precise_bn=False)
 # the options of the networks that read the measurements (the policies keep the defaults)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms")
 # learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
@@ -188,6 +188,10 @@ def parse(argv=None) -> argparse.Namespace:
                    help="every network's learning rate over its epochs (learning.cli train "
                         "--lr-schedule; constant: as the paper states none); one for every "
                         "gait, GAIT=NAME for one")
+    p.add_argument("--precise-bn", action="store_true",
+                   help="every network also keeps batch-norm statistics over its whole "
+                        "training split, used from then on (learning.cli train --precise-bn; "
+                        "not in the paper)")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -225,6 +229,7 @@ class Run:
             raise ValueError(f"--start-oversample and --start-window-ms must be >= 1, got "
                              f"{args.start_oversample}, {args.start_window_ms}")
         self._lr_schedule = per_gait(args.lr_schedule, "--lr-schedule", _schedule, "constant")
+        self.precise_bn = bool(args.precise_bn)
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -267,7 +272,7 @@ class Run:
     def training(self, gait: str) -> dict:
         """What a gait's networks were trained with (its train marker)."""
         return dict(input_noise=self.noise("policy", gait), **self.history("estimator"),
-                    lr_schedule=self.lr_schedule(gait))
+                    lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -314,7 +319,8 @@ def stage_train(run: Run, gait: str) -> dict:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
                                 input_noise=run.noise(network, gait),
-                                lr_schedule=run.lr_schedule(gait), **run.history(network))
+                                lr_schedule=run.lr_schedule(gait), precise_bn=run.precise_bn,
+                                **run.history(network))
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -413,7 +419,7 @@ def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
             "--epochs", str(run.epochs(gait)), "--batch-size", str(s.batch_size),
             "--seeds", str(run.seed), "--unroll", str(s.unroll),
             "--input-noise", str(run.noise(network, gait)),
-            "--lr-schedule", run.lr_schedule(gait),
+            "--lr-schedule", run.lr_schedule(gait), *(["--precise-bn"] if run.precise_bn else []),
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]
 
@@ -750,9 +756,10 @@ def main(argv=None) -> None:
             had = type(want)(trained.get(key, TRAIN_DEFAULTS[key]))  # markers from before
             if had != want:
                 flag = "--" + key.replace("_", "-")
-                raise SystemExit(f"{run.gait_dir(g)} holds networks trained with {flag} "
-                                 f"{had}, not {want}: pass that value, or another --work "
-                                 f"for a new training")
+                how = (f"{'with' if had else 'without'} {flag}" if isinstance(want, bool)
+                       else f"with {flag} {had}, not {want}")
+                raise SystemExit(f"{run.gait_dir(g)} holds networks trained {how}: pass "
+                                 f"that value, or another --work for a new training")
         for stage in STAGES:
             if stage not in args.stages:
                 continue

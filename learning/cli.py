@@ -181,7 +181,7 @@ def cmd_train(a) -> None:
               lr_schedule=a.lr_schedule, batch_size=a.batch_size, n_hist=a.n_hist,
               hist_pool=a.hist_pool, seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise, start_oversample=a.start_oversample,
-              start_window_ms=a.start_window_ms)
+              start_window_ms=a.start_window_ms, precise_bn=a.precise_bn)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -323,6 +323,9 @@ def parser() -> argparse.ArgumentParser:
                    help="repeat the first --start-window-ms steps of every training "
                         "rollout this many times per epoch (the padded-history start)")
     t.add_argument("--start-window-ms", type=int, default=300)
+    t.add_argument("--precise-bn", action="store_true",
+                   help="at the last epoch, also save batch-norm statistics over the whole "
+                        "training split (loaded instead of the running averages)")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

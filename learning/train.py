@@ -79,6 +79,12 @@ class TrainConfig:
     # the last epochs take small steps, so the final weights are not one noisy Adam
     # iterate. A resumed cosine run asked for more epochs continues on the new schedule.
     lr_schedule: str = "constant"
+    # at the run's last epoch, also save batch-norm statistics recomputed over the whole
+    # training split (precise_batch_stats: one pass, the inputs with input_noise, as the
+    # layers saw them) beside the running averages (momentum 0.9: about the last ten
+    # minibatches, so they move from epoch to epoch); load() then returns them. The
+    # training state itself is untouched: a resumed run goes on as if never stopped.
+    precise_bn: bool = False
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
@@ -276,7 +282,8 @@ def _compiled(static: TrainConfig):
 
 def _static(config: TrainConfig) -> TrainConfig:
     return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1, eval_chunk=1,
-                   lr_schedule="constant")  # the schedule's factor is an argument
+                   lr_schedule="constant",  # the schedule's factor is an argument
+                   precise_bn=False)  # after training, not in the compiled epoch
 
 
 @dataclass
@@ -300,7 +307,8 @@ class TrainResult:
 
 
 # ------------------------------------------------------------------ checkpoints
-_RESUMABLE = ("epochs", "checkpoint_every", "unroll")  # config fields a resumed run may change
+# config fields a resumed run may change
+_RESUMABLE = ("epochs", "checkpoint_every", "unroll", "precise_bn")
 
 
 @dataclass
@@ -374,9 +382,14 @@ def _restore(run: _Run, template: TrainState):
     return out["state"], curves
 
 
-def _save(mngr, out_dir, epoch: int, state: TrainState, curves: dict) -> None:
-    mngr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                             curves=ocp.args.JsonSave(curves)))
+def _save(mngr, out_dir, epoch: int, state: TrainState, curves: dict,
+          precise: dict | None = None) -> None:
+    """A checkpoint: the training state, the curves and (precise) the precise batch
+    statistics, an item of its own that resuming never reads."""
+    items = dict(state=ocp.args.StandardSave(state), curves=ocp.args.JsonSave(curves))
+    if precise is not None:
+        items["precise"] = ocp.args.StandardSave(precise)
+    mngr.save(epoch, args=ocp.args.Composite(**items))
     mngr.wait_until_finished()
     _write_json(Path(out_dir) / "curves.json", curves)
 
@@ -487,9 +500,25 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
                 speed = f"first epoch {t0 - t_start:.1f} s with compile"
             tqdm.write(f"epoch {e + 1}/{config.epochs} train {np.mean(tr):.4f} test "
                        f"{np.mean(te):.4f} (mean of {len(seeds)} seeds) {speed}")
+        precise = None
+        if config.precise_bn and e + 1 == config.epochs:
+            precise = _precise_stats(config, state.params, data, config.input_noise)
+            curves["precise_bn"] = dict(
+                epoch=e + 1, input_noise=config.input_noise, seed=0,
+                test_loss_before=curves["test_loss"][-1],
+                test_loss_after=np.asarray(test_loss(state.replace(batch_stats=precise),
+                                                     data)).tolist())
         if out_dir is not None and ((e + 1) % config.checkpoint_every == 0 or e + 1 == end):
-            _save(mngr, out_dir, e + 1, state, curves)
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
+            _save(mngr, out_dir, e + 1, state, curves, precise)
+    if config.precise_bn and start == end == config.epochs and "precise_bn" not in curves \
+            and verbose:
+        tqdm.write(f"{out_dir}: trained before without precise batch statistics; "
+                   "`python -m learning.cli precise-bn` writes a copy with them")
+    stats = state.batch_stats
+    if config.precise_bn and end == config.epochs and "precise_bn" in curves:
+        stats = precise if start < end else (_load_precise(Path(out_dir), end, stats)
+                                             or stats)
+    variables = {"params": state.params, "batch_stats": stats}
     return TrainResult(config, seeds, variables, in_n, out_n, curves, end)
 
 
@@ -504,9 +533,23 @@ def saved_epochs(out_dir) -> list[int]:
     return sorted(_manager(d).all_steps()) if (d / "ckpt").is_dir() else []
 
 
-def load(out_dir, epoch: int | None = None) -> TrainResult:
+def _load_precise(out_dir: Path, epoch: int, template):
+    """The precise batch statistics saved with a checkpoint, or None if it has none."""
+    if not (out_dir / "ckpt" / str(epoch) / "precise").is_dir():
+        return None
+    args = ocp.args.Composite(precise=ocp.args.StandardRestore(template))
+    try:
+        return _manager(out_dir).restore(epoch, args=args)["precise"]
+    except Exception as e:  # orbax raises several types for damaged files
+        raise ValueError(f"{out_dir}: corrupt precise batch statistics at epoch {epoch}: "
+                         f"{e!r}") from e
+
+
+def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult:
     """The latest checkpoint of a training run directory, or that of `epoch` (one of
-    saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt."""
+    saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt. Its
+    precise batch statistics where it has them (TrainConfig.precise_bn), unless
+    precise=False (the running ones training left)."""
     run = read_run(out_dir)
     if run.step is None:
         raise FileNotFoundError(f"{out_dir}: no checkpoint saved yet")
@@ -522,7 +565,11 @@ def load(out_dir, epoch: int | None = None) -> TrainResult:
                             "collected with this version")
     init = _compiled(_static(run.config))[0]
     state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    stats = _load_precise(Path(out_dir), run.step, state.batch_stats) if precise else None
+    if stats is None:
+        curves.pop("precise_bn", None)  # (the record of statistics not returned)
+    variables = {"params": state.params,
+                 "batch_stats": state.batch_stats if stats is None else stats}
     return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
 
 
@@ -544,6 +591,12 @@ def precise_batch_stats(result: TrainResult, arrays: dict | None, groups=None,
         raise ValueError(f"input_noise must be >= 0, got {input_noise}")
     if data is None:
         data = prepare(cfg, arrays, (result.in_norm, result.out_norm), groups)[0]
+    bs = _precise_stats(cfg, result.variables["params"], data, noise, seed)
+    return replace(result, variables={**result.variables, "batch_stats": bs})
+
+
+def _precise_stats(cfg: TrainConfig, params, data: Data, noise: float, seed: int = 0):
+    """precise_batch_stats of the params stacked over seeds (S, ...)."""
     net = cfg.network_module()[0].clone(bn_momentum=0.0)  # running stats = this batch's
     n, b = data.x_train.shape[0], cfg.batch_size
     key = jax.random.PRNGKey(seed)
@@ -552,37 +605,41 @@ def precise_batch_stats(result: TrainResult, arrays: dict | None, groups=None,
 
     @jax.jit
     @functools.partial(jax.vmap, in_axes=(0, None))
-    def stats(v, x_train):
+    def stats(params, x_train):
         def one(total, idx_key):
             idx, k = idx_key
             x = x_train[idx]
             if noise > 0:
                 x = x + (noise * jax.random.normal(k, x.shape, x.dtype)).at[:, -1].set(0.0)
-            _, upd = net.apply(v, x, train=True, mutable=["batch_stats"])
+            _, upd = net.apply({"params": params, "batch_stats": zero}, x, train=True,
+                               mutable=["batch_stats"])
             return jax.tree.map(jnp.add, total, upd["batch_stats"]), None
-        zero = jax.tree.map(jnp.zeros_like, v["batch_stats"])
+        zero = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
         total, _ = jax.lax.scan(one, zero, (batches, keys))
         return jax.tree.map(lambda a: a / batches.shape[0], total)
 
-    bs = stats(result.variables, data.x_train)
-    return replace(result, variables={**result.variables, "batch_stats": bs})
+    shapes = jax.eval_shape(lambda: networks.init_variables(
+        net, data.x_train.shape[-1], jax.random.PRNGKey(0)))["batch_stats"]
+    return stats(params, data.x_train)
 
 
 def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
                               input_noise: float | None = None, seed: int = 0) -> dict:
     """A copy of the run src_dir at its latest epoch with precise batch statistics
     (precise_batch_stats) into the new run directory out_dir, written whole or not at
-    all (a temporary directory renamed); loads, evaluates and resumes like any run. Its
-    config.json records the source and the input noise ("precise_bn"), its curves.json
-    the test loss before and after. Returns that record."""
+    all (a temporary directory renamed): the run with TrainConfig.precise_bn, its
+    training state as it was (a resumed copy goes on as the source would). Its
+    config.json names the source ("precise_bn_from"), its curves.json records the input
+    noise and the test loss before and after ("precise_bn"). Returns that record."""
     src, out = Path(src_dir), Path(out_dir)
     if out.exists():
         raise FileExistsError(f"{out} exists; precise batch statistics go into a new run "
                               "directory")
-    res = load(src)
+    res = load(src, precise=False)
     run = read_run(src)
     init = _compiled(_static(run.config))[0]
     state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
+    curves.pop("precise_bn", None)
     new = precise_batch_stats(res, arrays, groups, input_noise, seed)
     rec = {"from": str(src), "epoch": run.step,
            "input_noise": run.config.input_noise if input_noise is None else float(input_noise),
@@ -593,11 +650,11 @@ def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
         shutil.rmtree(tmp)  # a copy interrupted before: never renamed, so never used
     tmp.mkdir(parents=True)
     meta = json.loads((src / "config.json").read_text())
-    _write_json(tmp / "config.json", {**meta, "precise_bn": rec})
+    meta["config"] = replace(run.config, precise_bn=True).to_json()
+    _write_json(tmp / "config.json", {**meta, "precise_bn_from": str(src)})
     shutil.copy2(src / "normalizers.json", tmp / "normalizers.json")
-    _save(_manager(tmp), tmp, run.step,
-          state.replace(batch_stats=new.variables["batch_stats"]),
-          {**curves, "precise_bn": rec})
+    _save(_manager(tmp), tmp, run.step, state, {**curves, "precise_bn": rec},
+          new.variables["batch_stats"])
     os.replace(tmp, out)
     return rec
 

@@ -91,7 +91,8 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
 
     run = reproduce.Run(reproduce.parse([
         "--gaits", "trot", "jump", "bound", "--work", str(tmp_path), "--epochs", "60",
-        "jump=200", "--input-noise", "trot=0.1", "1.0", "--lr-schedule", "jump=cosine"]))
+        "jump=200", "--input-noise", "trot=0.1", "1.0", "--lr-schedule", "jump=cosine",
+        "--precise-bn"]))
     want = {"trot": (60, 0.1, "constant"), "jump": (200, 1.0, "cosine"),
             "bound": (60, 1.0, "constant")}
     for g, (epochs, noise, sched) in want.items():
@@ -101,7 +102,8 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
             run.training(g)["lr_schedule"] == sched
         a = cli.parser().parse_args(reproduce.train_args(run, g, "policy", "pd", tmp_path,
                                                          tmp_path))
-        assert (a.epochs, a.input_noise, a.lr_schedule) == want[g]
+        assert (a.epochs, a.input_noise, a.lr_schedule) == want[g] and a.precise_bn
+        assert run.training(g)["precise_bn"] is True
     paper = reproduce.Run(reproduce.parse(["--input-noise", "bound=0.5"]))
     assert paper.epochs("jump") == reproduce.PAPER.epochs and paper.noise("policy", "trot") == 0
     assert paper.noise("policy", "bound") == 0.5 and paper.lr_schedule("trot") == "constant"
@@ -122,6 +124,10 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
         reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
                         str(tmp_path / "r"), "--input-noise", "1.0", "trot=0.1",
                         "--lr-schedule", "jump=cosine", "--stages", "evaluate"])
+    with pytest.raises(SystemExit, match="jump holds networks trained without --precise-bn"):
+        reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
+                        str(tmp_path / "r"), "--input-noise", "1.0", "--precise-bn",
+                        "--stages", "evaluate"])
 
 
 def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):

@@ -380,7 +380,10 @@ def test_precise_batch_stats_average_the_training_batches_and_copy_the_run(data,
     assert _max_diff(back.variables, p.variables) == 0 and back.epoch == 2
     np.testing.assert_allclose(T.held_out_loss(back, data), rec["test_loss_after"], rtol=1e-6)
     np.testing.assert_allclose(rec["test_loss_before"], r.curves["test_loss"][-1], rtol=1e-5)
-    assert json.loads((out / "config.json").read_text())["precise_bn"] == rec
+    assert json.loads((out / "config.json").read_text())["precise_bn_from"] == str(src)
+    assert json.loads((out / "curves.json").read_text())["precise_bn"] == rec
+    assert T.load(out).config.precise_bn and not T.load(src).config.precise_bn
+    assert _max_diff(T.load(out, precise=False).variables, r.variables) == 0  # state as is
     assert not (tmp_path / "precise.tmp").exists()
     with pytest.raises(FileExistsError, match="new run directory"):
         T.write_precise_batch_stats(src, out, data)
@@ -397,3 +400,30 @@ def test_precise_batch_stats_average_the_training_batches_and_copy_the_run(data,
     # trained on from the copy: the running statistics again, and the record goes
     T.train(replace(cfg, epochs=3), data, out, verbose=False)
     assert "precise_bn" not in json.loads((out / "curves.json").read_text())
+
+
+def test_precise_bn_at_the_last_epoch_leaves_training_and_resume_as_they_were(data, tmp_path):
+    cfg = replace(TINY, epochs=4, checkpoint_every=2, input_noise=0.3)
+    plain = T.train(cfg, data, tmp_path / "plain", verbose=False)
+    a = T.train(replace(cfg, precise_bn=True), data, tmp_path / "a", verbose=False)
+    T.train(replace(cfg, precise_bn=True), data, tmp_path / "b", stop_after=2, verbose=False)
+    assert not (tmp_path / "b" / "ckpt" / "2" / "precise").exists()  # not the last epoch
+    b = T.train(replace(cfg, precise_bn=True), data, tmp_path / "b", verbose=False)
+    # the weights and the running statistics of training are those of the plain run
+    for run in ("a", "b"):
+        assert _max_diff(T.load(tmp_path / run, precise=False).variables, plain.variables) == 0
+    want = T.precise_batch_stats(plain, data).variables["batch_stats"]
+    for res in (a, b, T.load(tmp_path / "a"), T.load(tmp_path / "b"),
+                T.train(replace(cfg, precise_bn=True), data, tmp_path / "a", verbose=False)):
+        assert _max_diff(res.variables["batch_stats"], want) < 1e-6
+        assert _max_diff(res.variables["params"], plain.variables["params"]) == 0
+    rec = a.curves["precise_bn"]
+    assert rec["epoch"] == 4 and rec["input_noise"] == 0.3
+    np.testing.assert_allclose(rec["test_loss_after"], T.held_out_loss(a, data), rtol=1e-5)
+    assert rec["test_loss_before"] == plain.curves["test_loss"][-1]
+    assert "precise_bn" not in T.load(tmp_path / "a", precise=False).curves
+    # trained on to more epochs: the statistics of the new last epoch
+    c = T.train(replace(cfg, epochs=6, precise_bn=True), data, tmp_path / "a", verbose=False)
+    assert c.curves["precise_bn"]["epoch"] == 6
+    assert _max_diff(c.variables["batch_stats"], T.precise_batch_stats(
+        T.load(tmp_path / "a", precise=False), data).variables["batch_stats"]) < 1e-6
