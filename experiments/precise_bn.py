@@ -40,7 +40,7 @@ def run_rows(run_dir, arrays, gait) -> list[dict]:
 
     rows = []
     for epoch in train.saved_epochs(run_dir):
-        res = train.load(run_dir, epoch)
+        res = train.load(run_dir, epoch, precise=False)
         cfg = res.config
         data = train.prepare(cfg, arrays, (res.in_norm, res.out_norm))[0]
         kinds = dict(test_running=res,
