@@ -640,11 +640,12 @@ def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
     init = _compiled(_static(run.config))[0]
     state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
     curves.pop("precise_bn", None)
-    new = precise_batch_stats(res, arrays, groups, input_noise, seed)
+    data = prepare(res.config, arrays, (res.in_norm, res.out_norm), groups)[0]
+    new = precise_batch_stats(res, None, input_noise=input_noise, seed=seed, data=data)
     rec = {"from": str(src), "epoch": run.step,
            "input_noise": run.config.input_noise if input_noise is None else float(input_noise),
-           "seed": int(seed), "test_loss_before": held_out_loss(res, arrays, groups).tolist(),
-           "test_loss_after": held_out_loss(new, arrays, groups).tolist()}
+           "seed": int(seed), "test_loss_before": held_out_loss(res, None, data=data).tolist(),
+           "test_loss_after": held_out_loss(new, None, data=data).tolist()}
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)  # a copy interrupted before: never renamed, so never used
