@@ -53,6 +53,12 @@ def classify(rate: float | None) -> str:
     return "stable" if rate >= STABLE else ("fails" if rate < FAILING else "partial")
 
 
+def pct(rate: float) -> str:
+    """A success rate in whole percent, or to a tenth where whole percent would round it
+    across a threshold (94.9% is partial, not the stable "95%")."""
+    return f"{rate:.0%}" if classify(round(rate, 2)) == classify(rate) else f"{rate:.1%}"
+
+
 def _fmt(x, nd=2, unit=""):
     return "-" if x is None else f"{x:.{nd}f}{unit}"
 
@@ -69,7 +75,7 @@ def success_table(rows: list[dict], gaits) -> tuple[str, list[dict]]:
             r = by.get((g, space, inp))
             rate = None if r is None else r["success_rate"]
             paper = PAPER.get((space, inp), {}).get(g)
-            ours = "-" if r is None else f"{rate:.0%} of {r['n']}"
+            ours = "-" if r is None else f"{pct(rate)} of {r['n']}"
             ptxt = "" if paper is None else (" (stable)" if paper else " (falls)")
             cells.append(ours + ptxt)
             if paper is not None and r is not None:
@@ -112,7 +118,7 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             "|---|---|---|---|---|"]
     for c in claims:
         out.append(f"| {c['action_space']} policy, {c['input']} input | {c['gait']} | "
-                   f"{'stable' if c['paper'] else 'falls'} | {c['ours']} ({c['rate']:.0%}) | "
+                   f"{'stable' if c['paper'] else 'falls'} | {c['ours']} ({pct(c['rate'])}) | "
                    f"{'yes' if c['reproduced'] else 'NO'} |")
     tm = _rows(results, "timing")
     if tm:

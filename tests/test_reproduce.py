@@ -35,6 +35,12 @@ def test_report_dagger_section_reads_the_reproductions_run_only():
     assert report.dagger_section(rows, ["trot"]) == []
 
 
+def test_report_rates_do_not_round_across_a_threshold():
+    assert report.pct(93 / 98) == "94.9%" and report.classify(93 / 98) == "partial"
+    assert report.pct(0.4999) == "50.0%" and report.pct(0.96) == "96%"
+    assert report.pct(1.0) == "100%" and report.pct(0.0) == "0%"
+
+
 def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_path):
     run = reproduce.Run(reproduce.parse(["--quick", "--input-noise", "0.6"]))
     assert [run.noise(net, "trot") for _, net, _ in reproduce.NETWORKS] == \
