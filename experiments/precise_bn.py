@@ -38,11 +38,12 @@ def run_rows(run_dir, arrays, gait) -> list[dict]:
     """One row per seed and saved epoch of a run directory."""
     from learning import train
 
-    rows = []
+    rows, data = [], None
     for epoch in train.saved_epochs(run_dir):
         res = train.load(run_dir, epoch, precise=False)
         cfg = res.config
-        data = train.prepare(cfg, arrays, (res.in_norm, res.out_norm))[0]
+        if data is None:  # one run's config and normalizers: the same for every epoch
+            data = train.prepare(cfg, arrays, (res.in_norm, res.out_norm))[0]
         kinds = dict(test_running=res,
                      test_precise=train.precise_batch_stats(res, None, data=data),
                      test_precise_clean=train.precise_batch_stats(res, None, input_noise=0,

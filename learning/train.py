@@ -545,11 +545,8 @@ def _load_precise(out_dir: Path, epoch: int, template):
                          f"{e!r}") from e
 
 
-def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult:
-    """The latest checkpoint of a training run directory, or that of `epoch` (one of
-    saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt. Its
-    precise batch statistics where it has them (TrainConfig.precise_bn), unless
-    precise=False (the running ones training left)."""
+def _load_state(out_dir, epoch: int | None = None):
+    """(run, training state, curves) of load's checkpoint."""
     run = read_run(out_dir)
     if run.step is None:
         raise FileNotFoundError(f"{out_dir}: no checkpoint saved yet")
@@ -564,7 +561,15 @@ def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult
                             "(the base orientation without yaw); retrain it on a dataset "
                             "collected with this version")
     init = _compiled(_static(run.config))[0]
-    state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
+    return (run, *_restore(run, init(jnp.asarray(run.seeds, jnp.uint32))))
+
+
+def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult:
+    """The latest checkpoint of a training run directory, or that of `epoch` (one of
+    saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt. Its
+    precise batch statistics where it has them (TrainConfig.precise_bn), unless
+    precise=False (the running ones training left)."""
+    run, state, curves = _load_state(out_dir, epoch)
     stats = _load_precise(Path(out_dir), run.step, state.batch_stats) if precise else None
     if stats is None:
         curves.pop("precise_bn", None)  # (the record of statistics not returned)
@@ -635,11 +640,11 @@ def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
     if out.exists():
         raise FileExistsError(f"{out} exists; precise batch statistics go into a new run "
                               "directory")
-    res = load(src, precise=False)
-    run = read_run(src)
-    init = _compiled(_static(run.config))[0]
-    state, curves = _restore(run, init(jnp.asarray(run.seeds, jnp.uint32)))
+    run, state, curves = _load_state(src)  # the running statistics, as load(precise=False)
     curves.pop("precise_bn", None)
+    res = TrainResult(run.config, run.seeds, {"params": state.params,
+                                              "batch_stats": state.batch_stats},
+                      *run.norms, dict(curves), run.step)
     data = prepare(res.config, arrays, (res.in_norm, res.out_norm), groups)[0]
     new = precise_batch_stats(res, None, input_noise=input_noise, seed=seed, data=data)
     rec = {"from": str(src), "epoch": run.step,
