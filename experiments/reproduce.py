@@ -366,18 +366,6 @@ def stage_dagger(run: Run, gait: str) -> dict:
     return dict(seconds=time.perf_counter() - t0, rows=rows)
 
 
-def _die_with_parent() -> None:
-    """preexec_fn of the training processes: on Linux they get SIGTERM when the parent
-    dies, even by SIGKILL, so no orphan keeps writing into a run directory."""
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None:
     """Train the networks side by side, `run.train_procs` processes at a time, each
     `python -m learning.cli train` into the run directory stage_train reads (so a later
@@ -388,7 +376,11 @@ def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None
     import subprocess
 
     nets.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    from learning.cli import PARENT_ENV
+
+    # the children stop when this process dies (learning.cli.die_with_parent)
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1",
+               **{PARENT_ENV: str(os.getpid())})
     todo, running, failed = list(NETWORKS), {}, []
     try:
         _supervise(run, gait, data_dir, nets, env, todo, running, failed)
@@ -435,7 +427,7 @@ def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
                                                                       data_dir, nets / name)]
             f = open(nets / f"{name}.log", "a")
             running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                              env=env, preexec_fn=_die_with_parent), f)
+                                              env=env), f)
             log(f"{gait}: train {name} in a process of its own (log {nets / name}.log)")
         time.sleep(10)
         for name in list(running):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -29,6 +30,29 @@ ROLE_FLAGS = {"policy": "--policy", "estimator": "--estimator", "end_to_end": "-
 
 def _fail(msg: str):
     raise SystemExit(f"error: {msg}")
+
+
+PARENT_ENV = "SENSORLOCO_PARENT_PID"
+
+
+def die_with_parent() -> None:
+    """A process started with PARENT_ENV set to its parent's pid (experiments.reproduce's
+    side-by-side trainings) gets SIGTERM when that parent dies, even by SIGKILL (Linux
+    prctl PR_SET_PDEATHSIG), so no orphan keeps writing into a run directory. Set here, in
+    the child, not in a preexec_fn: running Python between fork and exec of a
+    multithreaded JAX process can deadlock. Exits if the parent is already gone."""
+    pid = os.environ.get(PARENT_ENV)
+    if not pid:
+        return
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's clean-up stops us
+        pass
+    if os.getppid() != int(pid):  # it died before the prctl took effect
+        raise SystemExit(f"error: the process that started this one ({pid}) is gone")
 
 
 def network_spec(spec) -> tuple[Path, int | None]:
@@ -371,6 +395,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> None:
+    die_with_parent()
     a = parser().parse_args(argv)
     if a.command == "evaluate":
         from centroidal.gaits import GAITS

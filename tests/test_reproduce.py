@@ -176,3 +176,25 @@ def test_report_judges_the_c_export_against_50_us(tmp_path, slowest, verdict):
     text = report.write(tmp_path, tmp_path, gaits=["trot", "bound"]).read_text()
     assert (f"| deployed controller (C export) per action <= 50 µs | all | 0.5 ms | "
             f"{slowest:.1f} µs (slowest) | {verdict} |") in text
+
+
+def test_side_by_side_trainings_die_with_their_parent():
+    """reproduce's training processes set their parent-death signal themselves
+    (learning.cli.die_with_parent: no preexec_fn between fork and exec of a JAX
+    process), and refuse to start when the parent named is not theirs."""
+    import os
+    import subprocess
+    import sys
+
+    from learning.cli import PARENT_ENV
+
+    code = ("import ctypes; from learning import cli; cli.die_with_parent(); "
+            "s = ctypes.c_int(); ctypes.CDLL(None).prctl(2, ctypes.byref(s)); print(s.value)")
+    def run(pid):
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env=dict(os.environ, **{PARENT_ENV: pid}))
+
+    ok = run(str(os.getpid()))
+    assert ok.returncode == 0 and ok.stdout.split() == ["15"], ok.stderr  # SIGTERM
+    gone = run("1" if os.getpid() != 1 else "2")
+    assert gone.returncode == 1 and "is gone" in gone.stderr
