@@ -24,6 +24,11 @@ from mjx_solo import pytree
 from mjx_solo import sensors as S
 from mjx_solo.validate import check_array
 
+# reset's forward pass, compiled once per shapes: called eagerly (a reset outside jit)
+# it was dispatched op by op, 49 s the first time and 5 s every time after on a 2-core
+# CPU (measured); under an outer jit or vmap it is traced into the caller as before.
+_forward = jax.jit(mjx.forward)
+
 N_STATE = 43  # see state_vector
 # Layout version of state_vector: 1 had the full base quaternion, 2 (2026-12-17) the
 # quaternion without its yaw. Datasets and trained networks record it.
@@ -135,7 +140,7 @@ class SoloEnv:
             q = q.at[3:7].set(q[3:7] / jnp.linalg.norm(q[3:7]))
         v = jnp.zeros(C.NV) if v is None else check_array("v", v, (C.NV,))
         data = self._data0.replace(qpos=q.astype(jnp.float32), qvel=v.astype(jnp.float32))
-        data = mjx.forward(self.mjx_model, data)
+        data = _forward(self.mjx_model, data)
         return EnvState(data=data, sensors=S.init_sensors(self.config.noise, k_s),
                         push=Push.none() if push is None else push,
                         t=jnp.zeros(()))

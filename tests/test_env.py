@@ -68,8 +68,9 @@ def test_mjx_float64_equals_mujoco_c(env, mujoco_c_reference):
             d = mjx.step(mx, d.replace(ctrl=_pd(env, d.qpos, d.qvel, d.time)))
             return d, (d.qpos, d.qvel, d.sensordata)
 
-        _, (q, v, s) = jax.jit(lambda d: jax.lax.scan(body, d, None, length=N))(
-            mjx.forward(mx, d0))
+        # the forward pass inside the jit: eagerly it dispatches op by op (slow)
+        _, (q, v, s) = jax.jit(lambda d: jax.lax.scan(body, mjx.forward(mx, d), None,
+                                                      length=N))(d0)
         assert q.dtype == jnp.float64
     np.testing.assert_allclose(q, ref_q, atol=1e-9)
     np.testing.assert_allclose(v, ref_v, atol=1e-7)

@@ -42,15 +42,17 @@ def test_stance_feet_do_not_move_or_slide_to_first_order(setup):
     kin, q, v = setup
     with jax.enable_x64(True):
         qd, vd = jnp.asarray(q), jnp.asarray(v)
-        _, _, d_c = P.perturb(kin, jax.random.PRNGKey(2), qd, vd, TROT_CONTACT,
-                              P.PerturbScales(0.05, 0.2, 0.2, 0.2))
-        feet0, vel0 = kin.feet_pos(qd), kin.feet_vel(qd, vd)
+        _, _, d_c = jax.jit(lambda k: P.perturb(kin, k, qd, vd, TROT_CONTACT,
+                                                P.PerturbScales(0.05, 0.2, 0.2, 0.2)))(
+            jax.random.PRNGKey(2))
+        feet = jax.jit(lambda q, v: (kin.feet_pos(q), kin.feet_vel(q, v)))  # not op by op
+        feet0, vel0 = feet(qd, vd)
         errs = []
         for eps in (1e-2, 5e-3):
             q1 = K.integrate(qd, eps * d_c[:18])
             v1 = vd + eps * d_c[18:]
-            dp = np.asarray(kin.feet_pos(q1) - feet0)
-            dv = np.asarray(kin.feet_vel(q1, v1) - vel0)
+            fp, fv = feet(q1, v1)
+            dp, dv = np.asarray(fp - feet0), np.asarray(fv - vel0)
             stance = TROT_CONTACT > 0
             errs.append((np.abs(dp[stance]).max(), np.abs(dv[stance]).max(),
                          np.abs(dp[~stance]).max()))
