@@ -41,7 +41,7 @@ def die_with_parent() -> None:
     prctl PR_SET_PDEATHSIG), so no orphan keeps writing into a run directory. Set here, in
     the child, not in a preexec_fn: running Python between fork and exec of a
     multithreaded JAX process can deadlock. Exits if the parent is already gone."""
-    pid = os.environ.get(PARENT_ENV)
+    pid = os.environ.pop(PARENT_ENV, None)  # not for this process's own children
     if not pid:
         return
     try:
