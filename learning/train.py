@@ -564,6 +564,14 @@ def _load_state(out_dir, epoch: int | None = None):
     return (run, *_restore(run, init(jnp.asarray(run.seeds, jnp.uint32))))
 
 
+def _as_result(run, state, curves: dict, batch_stats=None) -> TrainResult:
+    """The TrainResult of a restored checkpoint: its weights with batch_stats (default
+    the running statistics training left)."""
+    variables = {"params": state.params,
+                 "batch_stats": state.batch_stats if batch_stats is None else batch_stats}
+    return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
+
+
 def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult:
     """The latest checkpoint of a training run directory, or that of `epoch` (one of
     saved_epochs); FileNotFoundError if there is none, ValueError if it is corrupt. Its
@@ -573,9 +581,7 @@ def load(out_dir, epoch: int | None = None, precise: bool = True) -> TrainResult
     stats = _load_precise(Path(out_dir), run.step, state.batch_stats) if precise else None
     if stats is None:
         curves.pop("precise_bn", None)  # (the record of statistics not returned)
-    variables = {"params": state.params,
-                 "batch_stats": state.batch_stats if stats is None else stats}
-    return TrainResult(run.config, run.seeds, variables, *run.norms, curves, run.step)
+    return _as_result(run, state, curves, stats)
 
 
 def precise_batch_stats(result: TrainResult, arrays: dict | None, groups=None,
@@ -642,9 +648,7 @@ def write_precise_batch_stats(src_dir, out_dir, arrays: dict, groups=None,
                               "directory")
     run, state, curves = _load_state(src)  # the running statistics, as load(precise=False)
     curves.pop("precise_bn", None)
-    res = TrainResult(run.config, run.seeds, {"params": state.params,
-                                              "batch_stats": state.batch_stats},
-                      *run.norms, dict(curves), run.step)
+    res = _as_result(run, state, dict(curves))
     data = prepare(res.config, arrays, (res.in_norm, res.out_norm), groups)[0]
     new = precise_batch_stats(res, None, input_noise=input_noise, seed=seed, data=data)
     rec = {"from": str(src), "epoch": run.step,
