@@ -14,7 +14,9 @@ policy on the ground-truth state (--policy: input "state"), estimator + policy
 project's convention (experiments.results_io.write_results): eval_success
 {gait, action_space, input, n, success_rate, velocity_error, ...}, push_recovery
 {gait, action_space, input, direction_deg, max_impulse_ns, ...} and compute_time
-{what, device, us_per_call}; rows of the same device and key are replaced, others kept.
+{what, device, us_per_call}, and eval_episodes {gait, action_space, input, episode, point,
+success, fall_time_s, ...}: one row per valid start (which starts fail, start by start);
+rows of the same device and key are replaced, others kept.
 """
 
 from __future__ import annotations
@@ -310,6 +312,13 @@ def cmd_evaluate(a) -> None:
         print(json.dumps(r))
     if a.write:
         merge_rows("eval_success", rows, ("gait", "action_space", "input"), a.results_dir)
+        spaces = {"expert": "nmpc"} | {name: c.action_space for name, c in ctrls.items()}
+        episodes = [dict(gait=a.gait, action_space=spaces[name], input=name, device=dev,
+                         seed=cfg.seed, git_commit=commit, **e)
+                    for name, m in res["metrics"].items()
+                    for e in E.episode_rows(m, res["starts"])]
+        merge_rows("eval_episodes", episodes, ("gait", "action_space", "input", "episode"),
+                   a.results_dir)
         if push_rows:
             merge_rows("push_recovery", push_rows,
                        ("gait", "action_space", "input", "direction_deg"), a.results_dir)

@@ -99,7 +99,8 @@ def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
 
 def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     """Episode starts (numpy): key (N, 2), q (N, 19), v (N, 18), t0 (N,), valid (N,),
-    yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push)."""
+    yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push),
+    point (N,) the index of the nominal point each episode starts from."""
     cfg = cfg.resolved()
     n = cfg.episodes
     ids = np.arange(n)
@@ -112,7 +113,7 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(q[:, 3:7])))
     return dict(key=np.asarray(k), q=q, v=v, t0=np.asarray(points["t"][p], np.float32),
                 valid=np.asarray(ok), yaw0=yaw0, wrench=np.zeros((n, 6), np.float32),
-                t_push=np.full(n, np.inf, np.float32))
+                t_push=np.full(n, np.inf, np.float32), point=p)
 
 
 ROLLOUT_KEYS = ("key", "q", "v", "t0", "wrench", "t_push")
@@ -202,6 +203,21 @@ def summarize(m: dict, valid, expert: dict | None = None) -> dict:
     return out
 
 
+def episode_rows(metrics: dict, starts: dict) -> list[dict]:
+    """One row per valid episode of episode_metrics: {episode, point, success,
+    fall_time_s (None for a success), v_forward, min_height}; which starts fail, to
+    compare seeds or controllers start by start (invalid starts are left out)."""
+    rows = []
+    for i in np.flatnonzero(np.asarray(starts["valid"], bool)):
+        fall = float(metrics["fall_time"][i])
+        rows.append(dict(episode=int(i), point=int(starts["point"][i]),
+                         success=bool(metrics["success"][i]),
+                         fall_time_s=None if np.isnan(fall) else round(fall, 3),
+                         v_forward=round(float(metrics["v_forward"][i]), 4),
+                         min_height=round(float(metrics["min_height"][i]), 4)))
+    return rows
+
+
 def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
              points: dict | None = None, with_expert: bool = True, mesh=None,
              progress=print, record=None) -> dict:
@@ -242,6 +258,6 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
     return out
 
 
-__all__ = ["EvalConfig", "episode_metrics", "evaluate", "expert_for", "expert_rollout",
+__all__ = ["EvalConfig", "episode_metrics", "episode_rows", "evaluate", "expert_for", "expert_rollout",
            "nominal_points",
            "perturbed_starts", "run_controller", "run_expert", "summarize"]

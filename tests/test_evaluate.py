@@ -206,6 +206,14 @@ def test_fall_time_is_the_first_failed_entry():
     s = E.summarize(m, np.ones(2, bool))
     assert s["success_rate"] == 0.5 and s["fall_time_s"] == [0.04, 0.04, 0.04]
     assert E.summarize(m, np.array([True, False]))["fall_time_s"] is None
+    # per episode, invalid starts left out: which start fell, and when
+    starts = dict(valid=np.array([True, True]), point=np.array([4, 0]))
+    rows = E.episode_rows(m, starts)
+    assert [(r["episode"], r["point"], r["success"], r["fall_time_s"]) for r in rows] == \
+        [(0, 4, True, None), (1, 0, False, 0.04)]
+    assert rows[1]["min_height"] == 0.2 and json.loads(json.dumps(rows)) == rows
+    starts["valid"] = np.array([False, True])
+    assert [r["episode"] for r in E.episode_rows(m, starts)] == [1]
 
 
 def test_pd_and_structured_policies_give_the_known_torque(env):
