@@ -258,6 +258,6 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
     return out
 
 
-__all__ = ["EvalConfig", "episode_metrics", "episode_rows", "evaluate", "expert_for", "expert_rollout",
-           "nominal_points",
-           "perturbed_starts", "run_controller", "run_expert", "summarize"]
+__all__ = ["EvalConfig", "episode_metrics", "episode_rows", "evaluate", "expert_for",
+           "expert_rollout", "nominal_points", "perturbed_starts", "run_controller",
+           "run_expert", "summarize"]
