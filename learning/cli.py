@@ -1,7 +1,7 @@
 """Command line for training and closed-loop evaluation.
 
     python -m learning.cli train --data DIR [DIR ...] --network policy --action-space pd
-        --out DIR [--init-from RUN]
+        --out DIR [--init-from RUN] [--state-from ESTIMATOR_RUN]
     python -m learning.cli evaluate --gait trot --policy DIR [--estimator DIR]
         [--end-to-end DIR] --episodes 100 --seconds 10 [--push] [--timing] [--write]
 
@@ -199,6 +199,12 @@ def save_points(path, gait: str, pts: dict) -> None:
 def cmd_train(a) -> None:
     from learning import store, train
 
+    if a.state_from:  # a wrong name fails before the dataset loads
+        try:
+            train.load(a.state_from)
+        except (FileNotFoundError, ValueError) as e:
+            _fail(f"--state-from {a.state_from}: {e}. Pass the --out directory of a "
+                  "finished `python -m learning.cli train --network estimator` run.")
     try:
         arrays, groups = store.load_aggregate(a.data)
     except (FileNotFoundError, ValueError) as e:
@@ -207,7 +213,8 @@ def cmd_train(a) -> None:
               lr_schedule=a.lr_schedule, batch_size=a.batch_size, n_hist=a.n_hist,
               hist_pool=a.hist_pool, seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise, start_oversample=a.start_oversample,
-              start_window_ms=a.start_window_ms, precise_bn=a.precise_bn)
+              start_window_ms=a.start_window_ms, precise_bn=a.precise_bn,
+              state_from=a.state_from or "")
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -359,6 +366,10 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--precise-bn", action="store_true",
                    help="at the last epoch, also save batch-norm statistics over the whole "
                         "training split (loaded instead of the running averages)")
+    t.add_argument("--state-from", default=None, metavar="ESTIMATOR_RUN",
+                   help="policy: also train on this estimator's states from the data's "
+                        "measurements (a second copy of every rollout, same targets and "
+                        "split): robustness to the estimator it will run with")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

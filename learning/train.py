@@ -85,6 +85,13 @@ class TrainConfig:
     # minibatches, so they move from epoch to epoch); load() then returns them. The
     # training state itself is untouched: a resumed run goes on as if never stopped.
     precise_bn: bool = False
+    # policy only, beyond the paper: an estimator run directory. Its estimates of the
+    # state from each rollout's own measurements (at the rollout's start from the padded
+    # history, as in closed loop) form a second copy of every rollout as policy input,
+    # beside the true state, with the same targets and the same split
+    # (with_estimated_states): the policy learns the errors of the estimator it will
+    # run with. "": the true state only (the paper).
+    state_from: str = ""
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
@@ -98,6 +105,9 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got "
                              f"{self.lr_schedule!r}")
+        if self.state_from and self.network != "policy":
+            raise ValueError(f"TrainConfig.state_from (an estimator's states as input) is "
+                             f"for a policy, not a {self.network} network")
         if not self.input_noise >= 0:
             raise ValueError(f"TrainConfig.input_noise must be >= 0, got {self.input_noise}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
@@ -176,6 +186,33 @@ def inputs_targets(config: TrainConfig, arrays: dict):
     return x.astype(np.float32), np.asarray(y, np.float32)
 
 
+def with_estimated_states(arrays: dict, groups, estimator, chunk: int = 64):
+    """(arrays', groups') for TrainConfig.state_from: the rollouts twice, first as they
+    are, then with "state" replaced by the estimator's output from their own measurement
+    history (float32; every other field, the targets among them, unchanged). groups'
+    is groups twice, so split_groups splits the copy exactly as the original: a rollout
+    and its copy are on the same side, and the test rollouts' estimates come from an
+    estimator that has not seen them if it was trained on this data with the same
+    split_seed. estimator: a TrainResult of an estimator network (seed 0's) or a run
+    directory; chunk: rollouts per batched call."""
+    if not isinstance(estimator, TrainResult):
+        estimator = load(estimator)
+    if estimator.config.network != "estimator":
+        raise ValueError(f"state_from needs an estimator run, got a "
+                         f"{estimator.config.network} network")
+    k = schema.check_arrays(arrays)[0]
+    groups = [k] if groups is None else [int(g) for g in groups]
+    x = inputs_targets(estimator.config, arrays)[0]  # (K, T, d_in)
+    pred, fn = estimator.predictor(0), jax.jit(networks.apply)
+    est = np.concatenate([np.asarray(fn(pred, jnp.asarray(x[i:i + chunk])))
+                          for i in range(0, k, chunk)]).astype(np.float32)
+    if est.shape != arrays["state"].shape:
+        raise ValueError(f"the estimator gives states {est.shape[2:]}, the dataset holds "
+                         f"{arrays['state'].shape[2:]}")
+    out = {f: np.concatenate([a, est if f == "state" else a]) for f, a in arrays.items()}
+    return out, groups + groups
+
+
 @struct.dataclass
 class Data:
     """Normalized samples: x_train (N, d_in), y_train (N, d_out); the test split padded
@@ -193,6 +230,8 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
     training rollouts only, unless given (norms=(in_norm, out_norm): on resume, checked
     to be those of this data; with check_norms=False, as for a fine-tune, used as they
     are). groups: rollouts per dataset of an aggregate (split_groups; default one)."""
+    if config.state_from:
+        arrays, groups = with_estimated_states(arrays, groups, config.state_from)
     x, y = inputs_targets(config, arrays)
     groups = [x.shape[0]] if groups is None else [int(g) for g in groups]
     if sum(groups) != x.shape[0]:
@@ -283,7 +322,8 @@ def _compiled(static: TrainConfig):
 def _static(config: TrainConfig) -> TrainConfig:
     return replace(config, seed=0, split_seed=0, epochs=1, checkpoint_every=1, eval_chunk=1,
                    lr_schedule="constant",  # the schedule's factor is an argument
-                   precise_bn=False)  # after training, not in the compiled epoch
+                   precise_bn=False,  # after training, not in the compiled epoch
+                   state_from="")  # the data's, not the graph's
 
 
 @dataclass
@@ -409,7 +449,8 @@ def _shard(state, seeds_arr, data, devices=None):
 
 
 def _check_init(config: TrainConfig, seeds, init: TrainResult) -> None:
-    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0, lr_schedule="constant")
+    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0, lr_schedule="constant",
+                    state_from="")  # e.g. a policy fine-tuned on an estimator's states
             for c in (init.config, config))
     if a != b:
         raise ValueError(f"init_from holds another network ({init.config}); a fine-tune "

@@ -324,6 +324,39 @@ def test_fine_tune_starts_from_the_run_it_names(data, tmp_path):
                      init_from=tmp_path / "base", verbose=False)
 
 
+def test_policy_on_an_estimators_states_gets_a_copy_of_each_rollout(data, tmp_path):
+    """state_from: every rollout again with the estimator's states as the policy input,
+    same targets, the copy on the same side of the split as its original; a fine-tune
+    from a policy trained on the true state."""
+    est_cfg = replace(TINY, network="estimator", hist_pool=2, epochs=1)
+    est = T.train(est_cfg, data, tmp_path / "est", verbose=False)
+    agg, groups = T.with_estimated_states(data, [12, 8], tmp_path / "est", chunk=7)
+    assert groups == [12, 8, 12, 8] and agg["state"].shape == (40, 50, 43)
+    for f in data:
+        np.testing.assert_array_equal(agg[f][:20], data[f])
+        if f != "state":
+            np.testing.assert_array_equal(agg[f][20:], data[f])
+    x = T.inputs_targets(est_cfg, data)[0]
+    np.testing.assert_allclose(agg["state"][20 + 3], est.predictor()(x[3]), atol=1e-5)
+    assert np.abs(agg["state"][20:] - data["state"]).mean() > 1e-2  # an estimate, not a copy
+    cfg = replace(TINY, epochs=1, state_from=str(tmp_path / "est"))
+    d, in_n, _, tr, te = T.prepare(cfg, data)
+    assert set(te) == set(T.split_rollouts(20, 0.1, 0)[1]) | {i + 20 for i in
+                                                              T.split_rollouts(20, 0.1, 0)[1]}
+    assert len(tr) == 36 and d.x_train.shape[0] == 36 * 50
+    np.testing.assert_allclose(in_n.mean, T.inputs_targets(cfg, agg)[0][tr].reshape(
+        -1, 44).mean(0), rtol=1e-4, atol=1e-5)
+    base = T.train(replace(TINY, epochs=1), data, tmp_path / "base", verbose=False)
+    ft = T.train_many(cfg, data, out_dir=tmp_path / "ft", init_from=tmp_path / "base",
+                      verbose=False)
+    np.testing.assert_array_equal(ft.in_norm.mean, base.in_norm.mean)  # the base's kept
+    assert T.read_run(tmp_path / "ft").config.state_from == str(tmp_path / "est")
+    with pytest.raises(ValueError, match="for a policy"):
+        replace(TINY, network="estimator", state_from="x")
+    with pytest.raises(ValueError, match="needs an estimator"):
+        T.with_estimated_states(data, None, tmp_path / "base")
+
+
 def test_the_cli_loads_one_named_seed_of_a_multi_seed_run(data, tmp_path):
     from learning import cli
 
