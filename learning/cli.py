@@ -214,7 +214,7 @@ def cmd_train(a) -> None:
               hist_pool=a.hist_pool, seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise, start_oversample=a.start_oversample,
               start_window_ms=a.start_window_ms, precise_bn=a.precise_bn,
-              state_from=a.state_from or "")
+              state_from=a.state_from or "", start_restarts=a.start_restarts)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -363,6 +363,10 @@ def parser() -> argparse.ArgumentParser:
                    help="repeat the first --start-window-ms steps of every training "
                         "rollout this many times per epoch (the padded-history start)")
     t.add_argument("--start-window-ms", type=int, default=300)
+    t.add_argument("--start-restarts", type=int, default=0,
+                   help="estimator / end_to_end: add this many cold starts per training "
+                        "rollout, windows of --start-window-ms steps from random steps "
+                        "with the history padded from their first measurement")
     t.add_argument("--precise-bn", action="store_true",
                    help="at the last epoch, also save batch-norm statistics over the whole "
                         "training split (loaded instead of the running averages)")

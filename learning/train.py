@@ -92,6 +92,12 @@ class TrainConfig:
     # (with_estimated_states): the policy learns the errors of the estimator it will
     # run with. "": the true state only (the paper).
     state_from: str = ""
+    # estimator / end_to_end, beyond the paper: cold starts inside the data. Each training
+    # rollout adds this many windows of start_window_ms steps that begin at steps drawn
+    # uniformly from it (fixed by split_seed), their history padded from the window's
+    # first measurement as at a closed-loop start (restart_windows). Start transients
+    # are otherwise one per rollout (start_oversample repeats the same ones). 0: none.
+    start_restarts: int = 0
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist)  # names
@@ -105,6 +111,10 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got "
                              f"{self.lr_schedule!r}")
+        if self.start_restarts < 0 or (self.start_restarts and self.network == "policy"):
+            raise ValueError(f"TrainConfig.start_restarts must be >= 0, and 0 for a policy "
+                             f"(its input has no history to restart), got "
+                             f"{self.start_restarts}")
         if self.state_from and self.network != "policy":
             raise ValueError(f"TrainConfig.state_from (an estimator's states as input) is "
                              f"for a policy, not a {self.network} network")
@@ -213,6 +223,29 @@ def with_estimated_states(arrays: dict, groups, estimator, chunk: int = 64):
     return out, groups + groups
 
 
+def restart_windows(arrays: dict, rollouts, n: int, window: int, seed: int) -> dict:
+    """TrainConfig.start_restarts' data: for each of the rollouts (indices), n windows of
+    `window` steps starting at steps drawn uniformly from 1 .. T - window (numpy
+    Generator(seed)), as rollouts of their own (len(rollouts) n, window, ...): every
+    per-step field sliced, the per-rollout fields repeated. inputs_targets of them pads
+    each window's history from its first step, as a closed-loop start does."""
+    t = schema.check_arrays(arrays)[1]
+    window = min(window, t - 1)
+    if window < 1:
+        raise ValueError(f"rollouts of {t} steps are too short for restarts")
+    rollouts = np.asarray(rollouts)
+    start = np.random.default_rng(seed).integers(1, t - window + 1, (len(rollouts), n))
+    steps = start[..., None] + np.arange(window)  # (Kr, n, w)
+    out = {}
+    for f, a in arrays.items():
+        if f in schema.STEP_FIELDS:
+            b = a[rollouts[:, None, None], steps]
+            out[f] = b.reshape(-1, window, *a.shape[2:])
+        else:
+            out[f] = np.repeat(a[rollouts], n, 0)
+    return out
+
+
 @struct.dataclass
 class Data:
     """Normalized samples: x_train (N, d_in), y_train (N, d_out); the test split padded
@@ -253,6 +286,11 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
         k, w = config.start_oversample, min(config.start_window_ms, x.shape[1])
         xtr, ytr = (np.concatenate([a] + [a[:, :w]] * (k - 1), 1) for a in (xtr, ytr))
     xtr, ytr = xtr.reshape(-1, x.shape[-1]), ytr.reshape(-1, y.shape[-1])
+    if config.start_restarts:  # cold starts inside the training rollouts
+        xw, yw = inputs_targets(config, restart_windows(
+            arrays, tr, config.start_restarts, config.start_window_ms, config.split_seed))
+        xtr = np.concatenate([xtr, f(xw, in_n).reshape(-1, x.shape[-1])])
+        ytr = np.concatenate([ytr, f(yw, out_n).reshape(-1, y.shape[-1])])
     if xtr.shape[0] < config.batch_size:
         raise ValueError(f"{xtr.shape[0]} training samples < batch_size {config.batch_size}")
     xte, yte = f(x[te], in_n).reshape(-1, x.shape[-1]), f(y[te], out_n).reshape(-1, y.shape[-1])

@@ -281,6 +281,32 @@ def test_start_oversample_repeats_each_training_rollouts_first_steps(data):
             replace(TINY, **bad)
 
 
+def test_start_restarts_add_cold_starts_inside_the_training_rollouts(data):
+    """Windows from drawn steps, as rollouts of their own: the history of a window's
+    first step is its first measurement repeated (a closed-loop start there)."""
+    w = T.restart_windows(data, np.array([2, 5]), 3, 10, seed=0)
+    assert w["meas"].shape == (6, 10, 30) and list(w["rollout_id"]) == [2, 2, 2, 5, 5, 5]
+    again = T.restart_windows(data, np.array([2, 5]), 3, 10, seed=0)
+    np.testing.assert_array_equal(again["meas"], w["meas"])  # fixed by the seed
+    for j in range(6):  # each window is a slice of its rollout
+        r = w["rollout_id"][j]
+        s = np.flatnonzero((data["meas"][r] == w["meas"][j, 0]).all(-1))[0]
+        assert 1 <= s <= 40
+        for f in ("meas", "state", "phase", "pd_target"):
+            np.testing.assert_array_equal(w[f][j], data[f][r, s:s + 10])
+    cfg = replace(TINY, network="estimator", epochs=1, start_restarts=3, start_window_ms=10)
+    x = T.inputs_targets(cfg, w)[0]
+    np.testing.assert_array_equal(x[:, 0, :-1], np.tile(w["meas"][:, 0], (1, 3)))
+    d0 = T.prepare(replace(cfg, start_restarts=0), data)[0]
+    d, in_n, _, tr, _ = T.prepare(cfg, data)
+    assert d.x_train.shape[0] == d0.x_train.shape[0] + len(tr) * 3 * 10
+    np.testing.assert_array_equal(d.x_train[: d0.x_train.shape[0]], d0.x_train)
+    np.testing.assert_array_equal(d.x_test, d0.x_test)  # the test split untouched
+    assert np.isfinite(T.train(cfg, data, verbose=False).curves["test_loss"][0]).all()
+    with pytest.raises(ValueError, match="0 for a policy"):
+        replace(TINY, start_restarts=2)
+
+
 def test_split_groups_keeps_each_datasets_split(data):
     one = T.split_groups([20], 0.1, 3)
     for a, b in zip(one, T.split_rollouts(20, 0.1, 3)):
