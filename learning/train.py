@@ -486,10 +486,14 @@ def _shard(state, seeds_arr, data, devices=None):
             jax.device_put(data, replicated))
 
 
+# what a fine-tune's start must share with it: the network and its input and output
+# layout (how it trains, on which samples, with what noise or schedule may differ)
+_NETWORK_FIELDS = ("network", "action_space", "n_hist", "hist_pool", "policy_hidden",
+                   "estimator_hidden", "state_version")
+
+
 def _check_init(config: TrainConfig, seeds, init: TrainResult) -> None:
-    a, b = (replace(c, **{k: 1 for k in _RESUMABLE}, lr=1.0, seed=0, lr_schedule="constant",
-                    state_from="")  # e.g. a policy fine-tuned on an estimator's states
-            for c in (init.config, config))
+    a, b = ({k: getattr(c, k) for k in _NETWORK_FIELDS} for c in (init.config, config))
     if a != b:
         raise ValueError(f"init_from holds another network ({init.config}); a fine-tune "
                          f"needs the same network, action space and sizes as {config}")

@@ -324,7 +324,7 @@ def test_fine_tune_starts_from_the_run_it_names(data, tmp_path):
     base = T.train(cfg, data, tmp_path / "base", verbose=False)
     more = synthetic(k=10, seed=1)
     agg = {f: np.concatenate([data[f], more[f]]) for f in data}
-    ft_cfg = replace(cfg, epochs=2, lr=1e-3)
+    ft_cfg = replace(cfg, epochs=2, lr=1e-3, input_noise=0.1)  # it may train otherwise
     ft = T.train_many(ft_cfg, agg, out_dir=tmp_path / "ft", groups=[20, 10],
                       init_from=tmp_path / "base", verbose=False)
     # it starts from the base: its normalizers, and its weights (the loss on the test split)
