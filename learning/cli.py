@@ -214,7 +214,8 @@ def cmd_train(a) -> None:
               hist_pool=a.hist_pool, seed=a.seeds[0], unroll=a.unroll,
               input_noise=a.input_noise, start_oversample=a.start_oversample,
               start_window_ms=a.start_window_ms, precise_bn=a.precise_bn,
-              state_from=a.state_from or "", start_restarts=a.start_restarts)
+              state_from=a.state_from or "", start_restarts=a.start_restarts,
+              phase_encoding=a.phase_encoding)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -374,6 +375,9 @@ def parser() -> argparse.ArgumentParser:
                    help="policy: also train on this estimator's states from the data's "
                         "measurements (a second copy of every rollout, same targets and "
                         "split): robustness to the estimator it will run with")
+    t.add_argument("--phase-encoding", default="linear", choices=["linear", "circle"],
+                   help="circle: the phase as [sin, cos] of 2 pi phase, continuous where "
+                        "it wraps (the exports take linear only)")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

@@ -149,7 +149,7 @@ def with_estimated(ctrl: Controller, components) -> Controller:
 
 
 def _io(p: Predictor) -> tuple[int, int]:
-    return p.in_norm.dim, p.out_norm.dim
+    return p.in_dim, p.out_norm.dim  # the raw input, whatever the phase encoding
 
 
 def _check(name: str, p: Predictor, want_in: int, want_out: int, hint: str) -> None:

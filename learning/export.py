@@ -65,6 +65,11 @@ def from_controller(ctrl) -> dict:
     if ctrl.kind not in ("estimator", "end_to_end"):
         raise ValueError(f"only proprioceptive controllers ('estimator', 'end_to_end') can "
                          f"be exported, got kind {ctrl.kind!r} (it reads the simulator's state)")
+    nets = [n for n in (ctrl.estimator, ctrl.policy, ctrl.end_to_end) if n is not None]
+    if any(n.phase_encoding != "linear" for n in nets):
+        raise ValueError("the exports (numpy and C) take the paper's linear phase input "
+                         "only; this controller has a network trained with "
+                         "phase_encoding 'circle'")
     out = dict(kind=ctrl.kind, action_space=ctrl.action_space, n_hist=int(ctrl.n_hist),
                hist_pool=int(ctrl.hist_pool), measured=bool(ctrl.measured),
                period=float(ctrl.period), gains=np.asarray(ctrl.gains, np.float32).tolist(),

@@ -10,6 +10,9 @@ Notation:
     estimator  : [meas history, phase] (H nm + 1)    -> 2 x 256 -> state (ns)
     end_to_end : [meas history, phase] (H nm + 1)    -> 2 x 256 -> latent (ns, linear)
                  -> [latent, phase] (ns + 1)          -> 3 x 256 -> action (na)
+With phase_encoding "circle" (beyond the paper) the phase enters as [sin 2 pi phase,
+cos 2 pi phase] (phase_features: one more input), continuous where the phase wraps
+from 1 to 0; the raw inputs above stay as they are (the Predictor maps them).
 Every hidden layer is Dense (no bias) -> BatchNorm -> ReLU (the paper: "all the layers are batch
 normalized"); the output layer is a plain Dense. Inputs and outputs are normalized
 (learning.normalize); `Predictor` wraps a trained network with both normalizers.
@@ -32,6 +35,28 @@ STATE_DIM, MEAS_DIM = 43, 30
 # (gyro) and the joint positions and velocities (encoders), state[8:35] = meas[3:30].
 MEASURED_STATE, MEASURED_MEAS = slice(8, 35), slice(3, 30)
 POLICY_HIDDEN, ESTIMATOR_HIDDEN = (256, 256, 256), (256, 256)
+
+
+PHASE_ENCODINGS = ("linear", "circle")
+
+
+def phase_dim(encoding: str) -> int:
+    """Network inputs the phase takes: 1 ("linear", the paper) or 2 ("circle")."""
+    if encoding not in PHASE_ENCODINGS:
+        raise ValueError(f"unknown phase encoding {encoding!r}; valid ones are "
+                         f"{list(PHASE_ENCODINGS)}")
+    return 1 if encoding == "linear" else 2
+
+
+def phase_features(x, encoding: str):
+    """Raw inputs (..., d + 1), the phase last, -> the network's (..., d + phase_dim):
+    as they are ("linear"), or the phase replaced by [sin 2 pi phase, cos 2 pi phase]
+    ("circle"). numpy or jax arrays."""
+    if phase_dim(encoding) == 1:
+        return x
+    xp = jnp if isinstance(x, jax.Array) else np
+    a = 2 * np.pi * x[..., -1:]
+    return xp.concatenate([x[..., :-1], xp.sin(a), xp.cos(a)], axis=-1)
 
 
 def with_measured(estimate, meas):
@@ -60,40 +85,44 @@ class MLP(nn.Module):
 
 
 class EndToEnd(nn.Module):
-    """(..., H nm + 1) -> (..., out_dim): estimator layers -> linear latent of width
-    latent_dim -> concatenate the phase (the input's last entry) -> policy layers."""
+    """(..., H nm + p) -> (..., out_dim): estimator layers -> linear latent of width
+    latent_dim -> concatenate the phase (the input's last p = phase_dim entries) ->
+    policy layers."""
 
     estimator_hidden: tuple[int, ...]
     policy_hidden: tuple[int, ...]
     out_dim: int
     latent_dim: int = STATE_DIM
     bn_momentum: float = 0.9
+    phase_dim: int = 1
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         m = self.bn_momentum
         latent = MLP(self.estimator_hidden, self.latent_dim, m, name="estimator")(x, train)
-        z = jnp.concatenate([latent, x[..., -1:]], axis=-1)
+        z = jnp.concatenate([latent, x[..., -self.phase_dim:]], axis=-1)
         return MLP(self.policy_hidden, self.out_dim, m, name="policy")(z, train)
 
 
 def make_network(name: str, action_space: str = "pd", n_hist: int = 10,
                  policy_hidden: tuple[int, ...] = POLICY_HIDDEN,
-                 estimator_hidden: tuple[int, ...] = ESTIMATOR_HIDDEN
-                 ) -> tuple[nn.Module, int, int]:
+                 estimator_hidden: tuple[int, ...] = ESTIMATOR_HIDDEN,
+                 phase_encoding: str = "linear") -> tuple[nn.Module, int, int]:
     """(module, in_dim, out_dim) of a named network ("policy" | "estimator" |
-    "end_to_end"). The action space sets out_dim of policy and end_to_end."""
+    "end_to_end"). The action space sets out_dim of policy and end_to_end; in_dim is
+    the width after phase_features."""
     if name not in NETWORKS:
         raise ValueError(f"unknown network {name!r}; valid ones are {list(NETWORKS)}")
     if n_hist < 1:
         raise ValueError(f"n_hist must be >= 1, got {n_hist}")
-    na = actions.action_dim(action_space)
-    hist_in = n_hist * MEAS_DIM + 1
+    na, p = actions.action_dim(action_space), phase_dim(phase_encoding)
+    hist_in = n_hist * MEAS_DIM + p
     if name == "policy":
-        return MLP(tuple(policy_hidden), na), STATE_DIM + 1, na
+        return MLP(tuple(policy_hidden), na), STATE_DIM + p, na
     if name == "estimator":
         return MLP(tuple(estimator_hidden), STATE_DIM), hist_in, STATE_DIM
-    return EndToEnd(tuple(estimator_hidden), tuple(policy_hidden), na), hist_in, na
+    return (EndToEnd(tuple(estimator_hidden), tuple(policy_hidden), na, phase_dim=p),
+            hist_in, na)
 
 
 def init_variables(net: nn.Module, in_dim: int, key) -> dict:
@@ -183,8 +212,16 @@ class Predictor:
     # estimator / end_to_end: steps averaged into each block of the history input
     # (measurement_history's pool; what the input width does not tell)
     hist_pool: int = struct.field(pytree_node=False, default=1)
+    # how the raw input's phase reaches the network (phase_features)
+    phase_encoding: str = struct.field(pytree_node=False, default="linear")
+
+    @property
+    def in_dim(self) -> int:
+        """Width of the raw input [..., phase] (the network's is phase_dim - 1 more)."""
+        return self.in_norm.dim - phase_dim(self.phase_encoding) + 1
 
     def __call__(self, x):
+        x = phase_features(x, self.phase_encoding)
         z = self.net.apply(self.variables, self.in_norm.apply(x), train=False)
         return self.out_norm.invert(z)
 

@@ -98,9 +98,14 @@ class TrainConfig:
     # first measurement as at a closed-loop start (restart_windows). Start transients
     # are otherwise one per rollout (start_oversample repeats the same ones). 0: none.
     start_restarts: int = 0
+    # how the phase enters the network (networks.phase_features), beyond the paper:
+    # "linear" (the paper: the phase in [0, 1) as one input) or "circle" ([sin, cos] of
+    # 2 pi phase: no jump where the phase wraps from 1 to 0).
+    phase_encoding: str = "linear"
 
     def __post_init__(self):
-        networks.make_network(self.network, self.action_space, self.n_hist)  # names
+        networks.make_network(self.network, self.action_space, self.n_hist,
+                              phase_encoding=self.phase_encoding)  # names
         if self.hist_pool < 1 or (self.network == "policy" and self.hist_pool != 1):
             raise ValueError(f"TrainConfig.hist_pool must be >= 1, and 1 for a policy (its "
                              f"input is the state, not a history), got {self.hist_pool}")
@@ -129,7 +134,13 @@ class TrainConfig:
     def network_module(self):
         """(module, d_in, d_out) of networks.make_network."""
         return networks.make_network(self.network, self.action_space, self.n_hist,
-                                     self.policy_hidden, self.estimator_hidden)
+                                     self.policy_hidden, self.estimator_hidden,
+                                     self.phase_encoding)
+
+    @property
+    def phase_dim(self) -> int:
+        """The network inputs the phase takes (the last ones)."""
+        return networks.phase_dim(self.phase_encoding)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -266,6 +277,7 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
     if config.state_from:
         arrays, groups = with_estimated_states(arrays, groups, config.state_from)
     x, y = inputs_targets(config, arrays)
+    x = networks.phase_features(x, config.phase_encoding)
     groups = [x.shape[0]] if groups is None else [int(g) for g in groups]
     if sum(groups) != x.shape[0]:
         raise ValueError(f"groups {groups} do not add up to the {x.shape[0]} rollouts")
@@ -289,6 +301,7 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
     if config.start_restarts:  # cold starts inside the training rollouts
         xw, yw = inputs_targets(config, restart_windows(
             arrays, tr, config.start_restarts, config.start_window_ms, config.split_seed))
+        xw = networks.phase_features(xw, config.phase_encoding)
         xtr = np.concatenate([xtr, f(xw, in_n).reshape(-1, x.shape[-1])])
         ytr = np.concatenate([ytr, f(yw, out_n).reshape(-1, y.shape[-1])])
     if xtr.shape[0] < config.batch_size:
@@ -332,7 +345,7 @@ def _compiled(static: TrainConfig):
         x = data.x_train[idx]
         if static.input_noise > 0:
             noise = static.input_noise * jax.random.normal(key, x.shape, x.dtype)
-            x = x + noise.at[:, -1].set(0.0)  # the phase is exact
+            x = x + noise.at[:, -static.phase_dim:].set(0.0)  # the phase is exact
 
         def loss_fn(params):
             pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
@@ -381,7 +394,8 @@ class TrainResult:
         """Eval-mode network of the i-th seed in raw units (networks.Predictor)."""
         v = jax.tree.map(lambda a: a[i], self.variables)
         return networks.Predictor(self.config.network_module()[0], v, self.in_norm,
-                                  self.out_norm, hist_pool=self.config.hist_pool)
+                                  self.out_norm, hist_pool=self.config.hist_pool,
+                                  phase_encoding=self.config.phase_encoding)
 
 
 # ------------------------------------------------------------------ checkpoints
@@ -489,7 +503,7 @@ def _shard(state, seeds_arr, data, devices=None):
 # what a fine-tune's start must share with it: the network and its input and output
 # layout (how it trains, on which samples, with what noise or schedule may differ)
 _NETWORK_FIELDS = ("network", "action_space", "n_hist", "hist_pool", "policy_hidden",
-                   "estimator_hidden", "state_version")
+                   "estimator_hidden", "state_version", "phase_encoding")
 
 
 def _check_init(config: TrainConfig, seeds, init: TrainResult) -> None:
@@ -704,7 +718,8 @@ def _precise_stats(cfg: TrainConfig, params, data: Data, noise: float, seed: int
             idx, k = idx_key
             x = x_train[idx]
             if noise > 0:
-                x = x + (noise * jax.random.normal(k, x.shape, x.dtype)).at[:, -1].set(0.0)
+                x = x + (noise * jax.random.normal(k, x.shape, x.dtype)).at[
+                    :, -cfg.phase_dim:].set(0.0)
             _, upd = net.apply({"params": params, "batch_stats": zero}, x, train=True,
                                mutable=["batch_stats"])
             return jax.tree.map(jnp.add, total, upd["batch_stats"]), None

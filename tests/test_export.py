@@ -194,3 +194,19 @@ def test_c_export_errors(env, tmp_path):
         export_c.build(cc="no-such-cc")
     with pytest.raises(ValueError, match="shape|finite"):
         export_c.CController(exp).step(np.zeros(29, np.float32), 0.0)
+
+
+def test_a_circle_phase_network_runs_and_its_export_is_refused(env):
+    net, d_in, _ = networks.make_network("estimator", "pd", H, estimator_hidden=(16,),
+                                         phase_encoding="circle")
+    est = networks.Predictor(net, networks.init_variables(net, d_in, jax.random.PRNGKey(4)),
+                             Normalizer.identity(d_in), Normalizer.identity(43),
+                             phase_encoding="circle")
+    assert est.in_dim == H * 30 + 1 == d_in - 1
+    ctrl = C.make_controller(env, "trot", "estimator", "pd",
+                             policy=predictor("policy", "pd", 0), estimator=est)
+    tau, _ = ctrl.act_core(ctrl.init(None, 0.0), jnp.zeros(43), jnp.ones(30), 0.3,
+                           jnp.zeros(12), jnp.zeros(12))
+    assert tau.shape == (12,) and np.isfinite(np.asarray(tau)).all()
+    with pytest.raises(ValueError, match="linear phase"):
+        export.from_controller(ctrl)

@@ -56,6 +56,32 @@ def test_end_to_end_uses_phase_in_latent():
     np.testing.assert_allclose(net.apply(v, x), y, rtol=1e-6)
 
 
+def test_circle_phase_is_continuous_across_the_wrap():
+    x = np.array([[5.0, 0.999], [5.0, 0.0], [5.0, 0.25]], np.float32)
+    np.testing.assert_array_equal(N.phase_features(x, "linear"), x)
+    f = N.phase_features(x, "circle")
+    assert f.shape == (3, 3) and (f[:, 0] == 5.0).all()
+    np.testing.assert_allclose(f[2, 1:], [1.0, 0.0], atol=1e-6)
+    assert np.abs(f[0] - f[1]).max() < 0.01  # 0.999 and 0 are neighbours on the circle
+    np.testing.assert_allclose(np.asarray(N.phase_features(jnp.asarray(x), "circle")), f,
+                               atol=1e-6)
+    for name, d_in in (("policy", 45), ("estimator", 302), ("end_to_end", 302)):
+        net, d, _ = N.make_network(name, n_hist=10, phase_encoding="circle")
+        assert d == d_in
+    net, d_in, _ = N.make_network("end_to_end", n_hist=1, policy_hidden=(8,),
+                                  estimator_hidden=(8,), phase_encoding="circle")
+    v = N.init_variables(net, d_in, jax.random.key(0))
+    assert v["params"]["policy"]["dense_0"]["kernel"].shape == (43 + 2, 8)  # latent + 2
+    # the Predictor maps the raw [input, phase] itself
+    p = N.Predictor(net, v, Normalizer.identity(d_in), Normalizer.identity(12),
+                    phase_encoding="circle")
+    raw = np.ones((2, 31), np.float32)
+    np.testing.assert_allclose(p(raw), net.apply(v, N.phase_features(raw, "circle")),
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="phase encoding"):
+        N.make_network("policy", phase_encoding="fourier")
+
+
 def test_batchnorm_train_and_eval():
     net = N.MLP((16, 16), 2)
     v = N.init_variables(net, 3, jax.random.key(0))

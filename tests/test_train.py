@@ -221,6 +221,8 @@ def test_input_noise_spares_the_phase(data):
     noisy = T.train(replace(TINY, input_noise=3.0), d, verbose=False)
     init, final = noisy.curves["init_test_loss"][0], noisy.curves["test_loss"][-1][0]
     assert final < 0.3 * init, (init, final)
+    circ = T.train(replace(TINY, input_noise=3.0, phase_encoding="circle"), d, verbose=False)
+    assert circ.curves["test_loss"][-1][0] < 0.3 * circ.curves["init_test_loss"][0]  # both
     clean = T.train(replace(TINY, epochs=2), d, verbose=False)
     noisy2 = T.train(replace(TINY, epochs=2, input_noise=0.5), d, verbose=False)
     assert _max_diff(clean.variables, noisy2.variables) > 1e-3  # the noise is applied
@@ -305,6 +307,26 @@ def test_start_restarts_add_cold_starts_inside_the_training_rollouts(data):
     assert np.isfinite(T.train(cfg, data, verbose=False).curves["test_loss"][0]).all()
     with pytest.raises(ValueError, match="0 for a policy"):
         replace(TINY, start_restarts=2)
+
+
+def test_circle_phase_encoding_trains_and_predicts_from_the_raw_phase(data, tmp_path):
+    cfg = replace(TINY, epochs=2, phase_encoding="circle", input_noise=0.5)
+    d, in_n, _, _, _ = T.prepare(cfg, data)
+    assert d.x_train.shape[1] == 45 and in_n.dim == 45
+    r = T.train(cfg, data, tmp_path / "circ", verbose=False)
+    assert r.curves["test_loss"][-1] < r.curves["init_test_loss"]
+    x = T.inputs_targets(cfg, data)[0]  # raw: the phase last
+    assert x.shape[-1] == 44
+    back = T.load(tmp_path / "circ")
+    assert back.config.phase_encoding == "circle"
+    np.testing.assert_allclose(back.predictor()(x[0, :5]), r.predictor()(x[0, :5]), atol=1e-6)
+    z = np.asarray(networks.phase_features(x[0, :5], "circle") - in_n.mean) / in_n.std
+    direct = r.config.network_module()[0].apply(
+        jax.tree.map(lambda a: a[0], r.variables), z)
+    np.testing.assert_allclose(r.predictor()(x[0, :5]), r.out_norm.invert(direct), atol=1e-5)
+    with pytest.raises(ValueError, match="another network"):  # not a start for linear
+        T.train_many(replace(TINY, epochs=1), data, init_from=tmp_path / "circ",
+                     verbose=False)
 
 
 def test_split_groups_keeps_each_datasets_split(data):
