@@ -377,7 +377,7 @@ def parser() -> argparse.ArgumentParser:
                         "split): robustness to the estimator it will run with")
     t.add_argument("--phase-encoding", default="linear", choices=["linear", "circle"],
                    help="circle: the phase as [sin, cos] of 2 pi phase, continuous where "
-                        "it wraps (the exports take linear only)")
+                        "it wraps")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE
+from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE, phase_dim
 
 FORMAT = "sensorloco-controller-v1"
 BN_EPS = 1e-5  # flax.linen.BatchNorm's default epsilon
@@ -65,11 +65,6 @@ def from_controller(ctrl) -> dict:
     if ctrl.kind not in ("estimator", "end_to_end"):
         raise ValueError(f"only proprioceptive controllers ('estimator', 'end_to_end') can "
                          f"be exported, got kind {ctrl.kind!r} (it reads the simulator's state)")
-    nets = [n for n in (ctrl.estimator, ctrl.policy, ctrl.end_to_end) if n is not None]
-    if any(n.phase_encoding != "linear" for n in nets):
-        raise ValueError("the exports (numpy and C) take the paper's linear phase input "
-                         "only; this controller has a network trained with "
-                         "phase_encoding 'circle'")
     out = dict(kind=ctrl.kind, action_space=ctrl.action_space, n_hist=int(ctrl.n_hist),
                hist_pool=int(ctrl.hist_pool), measured=bool(ctrl.measured),
                period=float(ctrl.period), gains=np.asarray(ctrl.gains, np.float32).tolist(),
@@ -78,17 +73,22 @@ def from_controller(ctrl) -> dict:
         e, p = ctrl.estimator, ctrl.policy
         out["stages"] = [fold_mlp(e.variables, e.in_norm, e.out_norm),
                          fold_mlp(p.variables, p.in_norm, p.out_norm)]
+        out["phase_encodings"] = [e.phase_encoding, p.phase_encoding]
     else:
         n = ctrl.end_to_end
         v = n.variables
         sub = lambda k: {c: v[c][k] for c in ("params", "batch_stats")}  # noqa: E731
-        # EndToEnd feeds the policy layers [latent, normalized phase]: the phase's
-        # normalization (the input's last feature) folds into their first layer
+        # EndToEnd feeds the policy layers [latent, normalized phase features]: the
+        # phase's normalization (the input's last k features) folds into their first layer
+        k = phase_dim(n.phase_encoding)
         pol = fold_mlp(sub("policy"), None, n.out_norm)
-        m, sd = float(n.in_norm.mean[-1]), float(n.in_norm.std[-1])
-        w, b = pol[0]
-        pol[0] = (np.concatenate([w[:-1], w[-1:] / sd]), b - w[-1] * m / sd)
+        m = np.asarray(n.in_norm.mean[-k:], np.float64)
+        sd = np.asarray(n.in_norm.std[-k:], np.float64)
+        w, b = (np.asarray(a, np.float64) for a in pol[0])
+        pol[0] = (np.concatenate([w[:-k], w[-k:] / sd[:, None]]).astype(np.float32),
+                  (b - (m / sd) @ w[-k:]).astype(np.float32))
         out["stages"] = [fold_mlp(sub("estimator"), n.in_norm, None), pol]
+        out["phase_encodings"] = [n.phase_encoding, n.phase_encoding]
     return out
 
 
@@ -147,11 +147,15 @@ class NumpyController:
         self.period = float(header["period"])
         self.kp, self.kd, self.kp_track, self.kd_track = (float(g) for g in header["gains"])
         self.limit = float(header["torque_limit"])
+        # each stage's phase input: "linear" (the phase) or "circle" (its sin and cos)
+        self.phase_encodings = list(header.get("phase_encodings", ["linear", "linear"]))
+        k0, k1 = self._k = [phase_dim(e) for e in self.phase_encodings]
         self._w = [[np.ascontiguousarray(np.vstack([w, np.reshape(b, (1, -1))]), np.float32)
                     for w, b in st] for st in stages]  # [W; b]: (d_in + 1, d_out)
-        # inputs of the two stages: [history, phase, 1] and [first stage's output, phase, 1]
-        self._x0 = np.zeros(self.n_hist * MEAS_DIM + 2, np.float32)
-        self._blocks = self._x0[:-2].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
+        # inputs of the two stages: [history, phase features, 1] and [first stage's
+        # output, phase features, 1]
+        self._x0 = np.zeros(self.n_hist * MEAS_DIM + k0 + 1, np.float32)
+        self._blocks = self._x0[:-1 - k0].reshape(self.n_hist, MEAS_DIM)  # a view of _x0
         self._x1 = np.zeros(self._w[1][0].shape[0], np.float32)
         # hidden buffers [h, 1]; the first stage writes its output into _x1, the second
         # into _a
@@ -161,7 +165,7 @@ class NumpyController:
             for buf in st:
                 buf[-1] = 1.0
         self._x0[-1] = self._x1[-1] = 1.0
-        self._first_out = self._x1[:-2]
+        self._first_out = self._x1[:-1 - k1]
         self._a = np.zeros(self._w[1][-1].shape[1], np.float32)
         self._tau, self._tmp = np.zeros(12, np.float32), np.zeros(12, np.float32)
         n, P = self.n_hist, self.pool
@@ -236,7 +240,15 @@ class NumpyController:
                 raw[-1] = meas
         else:
             self._push_pooled(meas)
-        x0[-2] = x1[-2] = phase
+        if self._k == [1, 1]:
+            x0[-2] = x1[-2] = phase
+        else:  # float32 sin and cos, as the C controller and the networks compute them
+            a = np.float32(2.0 * math.pi) * np.float32(phase)
+            for x, k in ((x0, self._k[0]), (x1, self._k[1])):
+                if k == 1:
+                    x[-2] = phase
+                else:
+                    x[-3], x[-2] = np.sin(a), np.cos(a)
         first = self._chain(self._w[0], self._hidden[0], x0, self._first_out)
         if self.kind == "estimator" and self.measured:
             first[MEASURED_STATE] = meas[MEASURED_MEAS]

@@ -34,11 +34,11 @@ import numpy as np
 from learning.actions import action_dim
 from learning.export import NumpyController
 from learning.export import load as load_export
-from learning.networks import MEAS_DIM
+from learning.networks import MEAS_DIM, phase_dim
 
 SRC = Path(__file__).resolve().parent / "c"
 NAME = "sensorloco_controller"
-VERSION = 1  # SLC_VERSION of the header
+VERSION = 2  # SLC_VERSION of the header
 KINDS, SPACES = ("estimator", "end_to_end"), ("torque", "pd", "structured")
 DEFAULT_FLAGS = ("-O3", "-march=native", "-std=c99")
 
@@ -52,12 +52,14 @@ def pack(exp) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         kind, space, n_hist, pool, measured = exp.kind, exp.space, exp.n_hist, exp.pool, \
             exp.measured
         gains = (exp.kp, exp.kd, exp.kp_track, exp.kd_track)
-        limit = exp.limit
+        limit, encodings = exp.limit, exp.phase_encodings
         stages = [[(w[:-1], w[-1]) for w in st] for st in exp._w]
     else:
         kind, space, n_hist = exp["kind"], exp["action_space"], exp["n_hist"]
         pool, measured = exp.get("hist_pool", 1), exp.get("measured", False)
         gains, limit, stages = exp["gains"], exp["torque_limit"], exp["stages"]
+        encodings = exp.get("phase_encodings", ["linear", "linear"])
+    k = [phase_dim(e) for e in encodings]
     if kind not in KINDS or space not in SPACES:
         raise ValueError(f"kind must be one of {KINDS} and action space one of {SPACES}, "
                          f"got {kind!r}, {space!r}")
@@ -74,16 +76,17 @@ def pack(exp) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             weights.append(np.vstack([w, b]).ravel())
         dims.append(d)
     n_act = action_dim(space)
-    if dims[0][0] != int(n_hist) * MEAS_DIM + 1 or dims[1][0] != dims[0][-1] + 1 \
+    if dims[0][0] != int(n_hist) * MEAS_DIM + k[0] or dims[1][0] != dims[0][-1] + k[1] \
             or dims[1][-1] != n_act:
         raise ValueError(f"stage widths do not chain: {dims[0]} then {dims[1]} (want input "
-                         f"{int(n_hist) * MEAS_DIM + 1} = history + phase, the second stage "
-                         f"taking the first's output + phase, action {n_act})")
+                         f"{int(n_hist) * MEAS_DIM + k[0]} = history + phase ({k[0]}), the "
+                         f"second stage taking the first's output + phase ({k[1]}), action "
+                         f"{n_act})")
     w = np.concatenate(weights).astype(np.float32)
     if not np.isfinite(w).all():
         raise ValueError("the export has non-finite weights: retrain or re-export it")
     ints = [VERSION, KINDS.index(kind), SPACES.index(space), int(n_hist), int(pool),
-            int(bool(measured)), len(stages[0]), len(stages[1]), *dims[0], *dims[1]]
+            int(bool(measured)), len(stages[0]), len(stages[1]), *k, *dims[0], *dims[1]]
     floats = [*map(float, gains), float(limit)]
     return np.asarray(ints, np.int32), np.asarray(floats, np.float32), w
 
@@ -150,7 +153,7 @@ class CController:
         out = self._lib.slc_first_output(self._ptr, ctypes.byref(n))
         self._first = np.ctypeslib.as_array(out, (n.value,))  # a view, kept current
         out = self._lib.slc_history(self._ptr, ctypes.byref(n))
-        self.history = np.ctypeslib.as_array(out, (n.value,))  # [features, phase]
+        self.history = np.ctypeslib.as_array(out, (n.value,))  # [features, phase input]
         self.estimate = self._first if self.kind == "estimator" else None
 
     def __del__(self):

@@ -12,10 +12,13 @@ from learning.normalize import Normalizer
 H = 3
 
 
-def predictor(name, space, seed, pool=1):
+LIN, CIRC = ("linear", "linear"), ("circle", "circle")
+
+
+def predictor(name, space, seed, pool=1, phase="linear"):
     """A small network with non-trivial BatchNorm statistics and normalizers."""
     net, d_in, d_out = networks.make_network(name, space, H, policy_hidden=(16, 16),
-                                             estimator_hidden=(16,))
+                                             estimator_hidden=(16,), phase_encoding=phase)
     v = networks.init_variables(net, d_in, jax.random.PRNGKey(seed))
     rng = np.random.default_rng(seed)
 
@@ -30,25 +33,31 @@ def predictor(name, space, seed, pool=1):
     v = jax.tree_util.tree_map_with_path(noisy, v)
     norm = lambda d: Normalizer(jnp.asarray(rng.normal(0, 1, d), jnp.float32),  # noqa: E731
                                 jnp.asarray(rng.uniform(0.5, 2, d), jnp.float32))
-    return networks.Predictor(net, v, norm(d_in), norm(d_out), hist_pool=pool)
+    return networks.Predictor(net, v, norm(d_in), norm(d_out), hist_pool=pool,
+                              phase_encoding=phase)
 
 
-def proprioceptive(env, kind, space, measured, pool):
-    """An "estimator" or "end_to_end" controller of small random networks."""
+def proprioceptive(env, kind, space, measured, pool, phase=LIN):
+    """An "estimator" or "end_to_end" controller of small random networks; phase: the
+    phase encodings of (estimator or end-to-end network, policy)."""
     if kind == "estimator":
-        return C.make_controller(env, "trot", kind, space, policy=predictor("policy", space, 0),
-                                 estimator=predictor("estimator", space, 1, pool),
+        return C.make_controller(env, "trot", kind, space,
+                                 policy=predictor("policy", space, 0, phase=phase[1]),
+                                 estimator=predictor("estimator", space, 1, pool, phase[0]),
                                  measured=measured)
     return C.make_controller(env, "trot", kind, space,
-                             end_to_end=predictor("end_to_end", space, 2, pool))
+                             end_to_end=predictor("end_to_end", space, 2, pool, phase[0]))
 
 
-@pytest.mark.parametrize("kind,space,measured,pool", [
-    ("estimator", "pd", True, 1), ("estimator", "pd", False, 1),
-    ("estimator", "structured", True, 1), ("end_to_end", "torque", True, 1),
-    ("estimator", "pd", False, 4), ("end_to_end", "pd", True, 2)])
-def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tmp_path):
-    ctrl = proprioceptive(env, kind, space, measured, pool)
+@pytest.mark.parametrize("kind,space,measured,pool,enc", [
+    ("estimator", "pd", True, 1, LIN), ("estimator", "pd", False, 1, LIN),
+    ("estimator", "structured", True, 1, LIN), ("end_to_end", "torque", True, 1, LIN),
+    ("estimator", "pd", False, 4, LIN), ("end_to_end", "pd", True, 2, LIN),
+    ("estimator", "pd", False, 1, ("circle", "linear")),
+    ("estimator", "pd", True, 4, ("linear", "circle")), ("end_to_end", "pd", True, 2, CIRC)])
+def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, enc,
+                                            tmp_path):
+    ctrl = proprioceptive(env, kind, space, measured, pool, enc)
     assert ctrl.hist_pool == pool
     path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
     pol = export.load(path)
@@ -72,7 +81,8 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, tm
     want_x = networks.measurement_history(np.stack(seen)[None], H, pool)[0, -1]
     np.testing.assert_allclose(networks.history_features(carry["hist"], H, pool), want_x,
                                atol=1e-6)
-    np.testing.assert_allclose(pol._x0[:-2], want_x, atol=1e-6)
+    np.testing.assert_allclose(pol._blocks.ravel(), want_x, atol=1e-6)
+    assert pol._x0.shape == (H * 30 + (2 if enc[0] == "circle" else 1) + 1,)
 
 
 @pytest.mark.parametrize("pool", [1, 3])
@@ -91,7 +101,7 @@ def test_numpy_history_over_long_runs(env, pool, tmp_path):
         want = networks.measurement_history(seen[None], H, pool)[0]
         for i, meas in enumerate(seen):
             pol.step(meas, 0.5)
-            np.testing.assert_allclose(pol._x0[:-2], want[i], atol=1e-6, rtol=1e-6)
+            np.testing.assert_allclose(pol._blocks.ravel(), want[i], atol=1e-6, rtol=1e-6)
 
 
 def test_export_errors(env, tmp_path):
@@ -111,18 +121,22 @@ def test_export_errors(env, tmp_path):
         pol.step(np.full(30, np.nan), 0.0)
 
 
-@pytest.mark.parametrize("kind,space,measured,pool", [
-    ("estimator", "pd", True, 1), ("estimator", "structured", False, 4),
-    ("end_to_end", "torque", True, 1), ("end_to_end", "pd", True, 3)])
-def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, tmp_path):
+@pytest.mark.parametrize("kind,space,measured,pool,enc", [
+    ("estimator", "pd", True, 1, LIN), ("estimator", "structured", False, 4, LIN),
+    ("end_to_end", "torque", True, 1, LIN), ("end_to_end", "pd", True, 3, LIN),
+    ("estimator", "pd", True, 2, ("circle", "linear")),
+    ("estimator", "structured", False, 1, ("linear", "circle")),
+    ("end_to_end", "pd", True, 3, CIRC)])
+def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, enc, tmp_path):
     """The C controller (learning/c) steps as the numpy export: history, both stages,
     the measured components, the torque law and its clip, over ring wraps, exact
     re-summations and a reset; a NaN measurement is refused."""
     from learning import export_c
 
-    ctrl = proprioceptive(env, kind, space, measured, pool)
+    ctrl = proprioceptive(env, kind, space, measured, pool, enc)
     path = export.save(export.from_controller(ctrl), tmp_path / "c.npz")
     pol, cpol = export.load(path), export_c.CController(path)
+    assert pol.phase_encodings == list(enc)
     pol.RESUM_EVERY = 7
     cpol.set_resum_every(7)
     rng = np.random.default_rng(11)
@@ -135,7 +149,7 @@ def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, tmp_
             phase = np.float32((0.07 * i) % 1.0)
             want = pol.step(meas, phase).copy()
             got = cpol.step(meas, phase)
-            np.testing.assert_allclose(cpol.history[:-1], pol._x0[:-2], atol=1e-6, rtol=1e-6)
+            np.testing.assert_allclose(cpol.history, pol._x0[:-1], atol=1e-6, rtol=1e-6)
             np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
             if kind == "estimator":
                 np.testing.assert_allclose(cpol.estimate, pol.estimate, atol=1e-5, rtol=1e-5)
@@ -195,18 +209,3 @@ def test_c_export_errors(env, tmp_path):
     with pytest.raises(ValueError, match="shape|finite"):
         export_c.CController(exp).step(np.zeros(29, np.float32), 0.0)
 
-
-def test_a_circle_phase_network_runs_and_its_export_is_refused(env):
-    net, d_in, _ = networks.make_network("estimator", "pd", H, estimator_hidden=(16,),
-                                         phase_encoding="circle")
-    est = networks.Predictor(net, networks.init_variables(net, d_in, jax.random.PRNGKey(4)),
-                             Normalizer.identity(d_in), Normalizer.identity(43),
-                             phase_encoding="circle")
-    assert est.in_dim == H * 30 + 1 == d_in - 1
-    ctrl = C.make_controller(env, "trot", "estimator", "pd",
-                             policy=predictor("policy", "pd", 0), estimator=est)
-    tau, _ = ctrl.act_core(ctrl.init(None, 0.0), jnp.zeros(43), jnp.ones(30), 0.3,
-                           jnp.zeros(12), jnp.zeros(12))
-    assert tau.shape == (12,) and np.isfinite(np.asarray(tau)).all()
-    with pytest.raises(ValueError, match="linear phase"):
-        export.from_controller(ctrl)

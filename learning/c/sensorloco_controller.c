@@ -17,13 +17,13 @@
 #define N_MEASURED 27
 
 struct slc_controller {
-    int kind, space, n_hist, pool, measured;
+    int kind, space, n_hist, pool, measured, phase[2];
     float kp, kd, kp_track, kd_track, limit;
     int n_layers[2];
     int dims[2][MAX_LAYERS + 1];
     const float *w[2][MAX_LAYERS]; /* into params: (dims[j] + 1) x dims[j + 1] */
     float *params;
-    float *x0, *x1;       /* [history, phase], [first stage's output, phase] */
+    float *x0, *x1;       /* [history, phase input], [first stage's output, phase input] */
     float *h[2];          /* two hidden buffers of the widest layer */
     float *out;           /* the second stage's output (the action) */
     double *ring, *sums, *leaving; /* pooled history: ring of n_hist * pool rows */
@@ -65,12 +65,14 @@ slc_controller *slc_create(const int32_t *ints, const float *floats, const float
     if (!c) return NULL;
     c->kind = ints[1], c->space = ints[2], c->n_hist = ints[3], c->pool = ints[4];
     c->measured = ints[5], c->n_layers[0] = ints[6], c->n_layers[1] = ints[7];
+    c->phase[0] = ints[8], c->phase[1] = ints[9];
     c->kp = floats[0], c->kd = floats[1], c->kp_track = floats[2], c->kd_track = floats[3];
     c->limit = floats[4];
-    const int32_t *d = ints + 8;
+    const int32_t *d = ints + 10;
     size_t n_params = 0;
     int widest = 0, ok = c->kind >= 0 && c->kind <= 1 && c->space >= 0 && c->space <= 2
-                         && c->n_hist >= 1 && c->pool >= 1;
+                         && c->n_hist >= 1 && c->pool >= 1 && c->phase[0] >= 1
+                         && c->phase[0] <= 2 && c->phase[1] >= 1 && c->phase[1] <= 2;
     for (int s = 0; s < 2 && ok; ++s) {
         ok = c->n_layers[s] >= 1 && c->n_layers[s] <= MAX_LAYERS;
         for (int j = 0; ok && j <= c->n_layers[s]; ++j) {
@@ -83,8 +85,8 @@ slc_controller *slc_create(const int32_t *ints, const float *floats, const float
         }
     }
     const int n_act = c->space == 2 ? 3 * SLC_N_JOINTS : SLC_N_JOINTS;
-    ok = ok && c->dims[0][0] == c->n_hist * MEAS + 1
-         && c->dims[1][0] == c->dims[0][c->n_layers[0]] + 1
+    ok = ok && c->dims[0][0] == c->n_hist * MEAS + c->phase[0]
+         && c->dims[1][0] == c->dims[0][c->n_layers[0]] + c->phase[1]
          && c->dims[1][c->n_layers[1]] == n_act
          && (!(c->kind == 0 && c->measured) || c->dims[0][c->n_layers[0]] >= 35);
     const size_t L = (size_t)c->n_hist * c->pool;
@@ -181,8 +183,13 @@ int slc_step(slc_controller *c, const float *meas, float phase, float *tau) {
         memcpy(c->x0 + (n - 1) * MEAS, meas, MEAS * sizeof(float));
     }
     const int d0 = c->dims[0][0], d1 = c->dims[1][0];
-    c->x0[d0 - 1] = phase;
-    c->x1[d1 - 1] = phase;
+    if (c->phase[0] == 2 || c->phase[1] == 2) { /* the phase on the circle */
+        const float a = 6.28318530717958647692f * phase, s = sinf(a), co = cosf(a);
+        if (c->phase[0] == 2) c->x0[d0 - 2] = s, c->x0[d0 - 1] = co;
+        if (c->phase[1] == 2) c->x1[d1 - 2] = s, c->x1[d1 - 1] = co;
+    }
+    if (c->phase[0] == 1) c->x0[d0 - 1] = phase;
+    if (c->phase[1] == 1) c->x1[d1 - 1] = phase;
     chain(c, 0, c->x0, c->x1);
     if (c->kind == 0 && c->measured)
         memcpy(c->x1 + MEASURED_STATE, meas + MEASURED_MEAS, N_MEASURED * sizeof(float));

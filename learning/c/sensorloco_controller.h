@@ -13,6 +13,8 @@
  * Parameter layout (written by learning.export_c):
  *   ints    = {version, kind (0 estimator, 1 end_to_end), space (0 torque, 1 pd,
  *              2 structured), n_hist, pool, measured, n_layers[0], n_layers[1],
+ *              phase[0], phase[1] (each stage's phase input: 1 the phase, 2 its sine
+ *              and cosine of 2 pi phase, the last inputs of the stage),
  *              dims of stage 0 (n_layers[0] + 1 widths, input first, no constant),
  *              dims of stage 1 (n_layers[1] + 1)}
  *   floats  = {kp, kd, kp_track, kd_track, torque_limit}
@@ -28,7 +30,7 @@
 extern "C" {
 #endif
 
-#define SLC_VERSION 1
+#define SLC_VERSION 2
 #define SLC_MEAS_DIM 30
 #define SLC_N_JOINTS 12
 
@@ -45,7 +47,7 @@ int slc_step(slc_controller *c, const float *meas, float phase, float *tau);
 /* The first stage's output: the estimator's state estimate (43), the end-to-end
  * network's latent; n receives its width. */
 const float *slc_first_output(const slc_controller *c, int *n);
-/* The first stage's input (the history features, n_hist * 30, then the phase). */
+/* The first stage's input (the history features, n_hist * 30, then the phase's). */
 const float *slc_history(const slc_controller *c, int *n);
 /* Steps between exact re-summations of the pooled running sums (default 100000). */
 void slc_set_resum_every(slc_controller *c, long n);
