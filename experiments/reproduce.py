@@ -51,9 +51,11 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 # learning.train.TrainConfig's defaults of the options a train marker records (a marker
 # from before an option existed was trained with its default)
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
-                      start_window_ms=300, lr_schedule="constant", precise_bn=False)
+                      start_window_ms=300, lr_schedule="constant", precise_bn=False,
+                      phase_encoding="linear")
 # the options of the networks that read the measurements (the policies keep the defaults)
-HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms")
+HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
+                   "phase_encoding")
 # learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -183,6 +185,10 @@ def parse(argv=None) -> argparse.Namespace:
                         "(learning.cli train --start-oversample; 1: not, as the paper)")
     p.add_argument("--start-window-ms", type=int, default=300,
                    help="the rollouts' first steps that --start-oversample repeats")
+    p.add_argument("--phase-encoding", default="linear", choices=["linear", "circle"],
+                   help="how the estimator and the end-to-end network read the gait phase "
+                        "(learning.cli train --phase-encoding; linear: as the paper, circle: "
+                        "its sine and cosine, continuous where it wraps)")
     p.add_argument("--lr-schedule", nargs="+", default=["constant"],
                    metavar="[GAIT=]{constant,cosine}",
                    help="every network's learning rate over its epochs (learning.cli train "
@@ -230,6 +236,7 @@ class Run:
                              f"{args.start_oversample}, {args.start_window_ms}")
         self._lr_schedule = per_gait(args.lr_schedule, "--lr-schedule", _schedule, "constant")
         self.precise_bn = bool(args.precise_bn)
+        self.phase_encoding = str(args.phase_encoding)
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -264,8 +271,8 @@ class Run:
             else 0.0
 
     def history(self, network: str) -> dict:
-        """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms of a network
-        (the policies read the state: the defaults)."""
+        """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms and
+        phase_encoding of a network (the policies read the state: the defaults)."""
         src = TRAIN_DEFAULTS if network == "policy" else vars(self)
         return {k: src[k] for k in HISTORY_OPTIONS}
 

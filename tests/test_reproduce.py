@@ -62,10 +62,13 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
         reproduce.TRAIN_DEFAULTS
     run = reproduce.Run(reproduce.parse(["--quick", "--n-hist", "20", "--hist-pool", "10",
                                          "--start-oversample", "4", "--start-window-ms", "200",
-                                         "--lr-schedule", "cosine"]))
+                                         "--lr-schedule", "cosine",
+                                         "--phase-encoding", "circle"]))
     assert [run.history(net) for _, net, _ in reproduce.NETWORKS] == \
-        [dict(n_hist=10, hist_pool=1, start_oversample=1, start_window_ms=300)] * 3 + \
-        [dict(n_hist=20, hist_pool=10, start_oversample=4, start_window_ms=200)] * 2
+        [dict(n_hist=10, hist_pool=1, start_oversample=1, start_window_ms=300,
+              phase_encoding="linear")] * 3 + \
+        [dict(n_hist=20, hist_pool=10, start_oversample=4, start_window_ms=200,
+              phase_encoding="circle")] * 2
     with pytest.raises(ValueError, match="start-oversample"):
         reproduce.Run(reproduce.parse(["--quick", "--start-oversample", "0"]))
     from learning import cli
@@ -87,6 +90,9 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     with pytest.raises(SystemExit, match="trained with --lr-schedule constant, not cosine"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--lr-schedule", "cosine", "--stages", "evaluate"])
+    with pytest.raises(SystemExit, match="trained with --phase-encoding linear, not circle"):
+        reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
+                        "--phase-encoding", "circle", "--stages", "evaluate"])
 
 
 def test_epochs_noise_and_schedule_per_gait(tmp_path):
