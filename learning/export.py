@@ -240,14 +240,11 @@ class NumpyController:
                 raw[-1] = meas
         else:
             self._push_pooled(meas)
-        if self._k == [1, 1]:
-            x0[-2] = x1[-2] = phase
-        else:  # float32 sin and cos, as the C controller and the networks compute them
+        x0[-2] = x1[-2] = phase
+        if 2 in self._k:  # float32 sin and cos, as the C controller and the networks do
             a = np.float32(2.0 * math.pi) * np.float32(phase)
             for x, k in ((x0, self._k[0]), (x1, self._k[1])):
-                if k == 1:
-                    x[-2] = phase
-                else:
+                if k == 2:
                     x[-3], x[-2] = np.sin(a), np.cos(a)
         first = self._chain(self._w[0], self._hidden[0], x0, self._first_out)
         if self.kind == "estimator" and self.measured:
