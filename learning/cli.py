@@ -199,12 +199,18 @@ def save_points(path, gait: str, pts: dict) -> None:
 def cmd_train(a) -> None:
     from learning import store, train
 
-    if a.state_from:  # a wrong name fails before the dataset loads
+    if a.state_from:  # a wrong name fails before the dataset loads (read_run: no weights)
+        hint = ("Pass the --out directory of a finished `python -m learning.cli train "
+                "--network estimator` run.")
         try:
-            train.load(a.state_from)
+            run = train.read_run(a.state_from)
         except (FileNotFoundError, ValueError) as e:
-            _fail(f"--state-from {a.state_from}: {e}. Pass the --out directory of a "
-                  "finished `python -m learning.cli train --network estimator` run.")
+            _fail(f"--state-from {a.state_from}: {e}. {hint}")
+        if run.config.network != "estimator":
+            _fail(f"--state-from {a.state_from}: a {run.config.network} network, not an "
+                  f"estimator. {hint}")
+        if run.step is None:
+            _fail(f"--state-from {a.state_from}: no checkpoint saved yet. {hint}")
     try:
         arrays, groups = store.load_aggregate(a.data)
     except (FileNotFoundError, ValueError) as e:
@@ -224,8 +230,8 @@ def cmd_train(a) -> None:
         cfg = train.TrainConfig(**kw)
         res = train.train_many(cfg, arrays, a.seeds, a.out, stop_after=a.stop_after,
                                groups=groups, init_from=a.init_from)
-    except FileNotFoundError as e:
-        _fail(f"--init-from {a.init_from}: {e}")
+    except FileNotFoundError as e:  # the fine-tune's start, or the estimator's checkpoint
+        _fail(f"--init-from {a.init_from}: {e}" if a.init_from else str(e))
     except ValueError as e:
         _fail(str(e))
     print(json.dumps({"out": str(a.out), "epoch": res.epoch,

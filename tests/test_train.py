@@ -403,6 +403,21 @@ def test_policy_on_an_estimators_states_gets_a_copy_of_each_rollout(data, tmp_pa
         replace(TINY, network="estimator", state_from="x")
     with pytest.raises(ValueError, match="needs an estimator"):
         T.with_estimated_states(data, None, tmp_path / "base")
+    from learning import cli  # the command line says which run is wrong, before the data
+
+    def fails(run):
+        with pytest.raises(SystemExit) as e:
+            cli.main(["train", "--data", str(tmp_path / "no_data"), "--network", "policy",
+                      "--state-from", str(run), "--out", str(tmp_path / "x")])
+        return str(e.value)
+
+    assert "no such training run" in fails(tmp_path / "missing")
+    assert "a policy network, not an estimator" in fails(tmp_path / "base")
+    (tmp_path / "empty").mkdir()
+    for f in ("config.json", "normalizers.json"):
+        (tmp_path / "empty" / f).write_text((tmp_path / "est" / f).read_text())
+    assert "no checkpoint saved yet" in fails(tmp_path / "empty")
+    assert "--data" in fails(tmp_path / "est")  # a good estimator: on to the dataset
 
 
 def test_the_cli_loads_one_named_seed_of_a_multi_seed_run(data, tmp_path):
