@@ -24,10 +24,10 @@ Stages, per gait, in order (each resumable; a finished stage is kept and skipped
             (by default at paper scale; with --quick only when named in --stages)
 and then, over all gaits: figures (Fig. 2, 3, 4 as PNG) and the report (REPORT.md).
 A stage's marker WORK/GAIT/STAGE.json holds its rows and wall time; results go to
-RESULTS/{eval_success, push_recovery, timing, train_time, pipeline_stages}.json by the
-project's convention. RESULTS is experiments/results at paper scale and
-experiments/output/quick/results with --quick (the committed paper-scale results are not
-overwritten by a quick run).
+RESULTS/{eval_success, eval_episodes, push_recovery, timing, train_time,
+pipeline_stages}.json by the project's convention. RESULTS is experiments/results at
+paper scale and experiments/output/quick/results with --quick (the committed
+paper-scale results are not overwritten by a quick run).
 """
 
 from __future__ import annotations
@@ -501,7 +501,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
 
     from experiments.results_io import device_name
     from learning.cli import history_fields
-    from learning.evaluate import evaluate
+    from learning.evaluate import episode_rows, evaluate
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
@@ -517,6 +517,11 @@ def stage_evaluate(run: Run, gait: str) -> dict:
                   train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy",
                                               gait),
                   **res[f"{a}/{i}"], **history_fields(c)) for (a, i), c in ctrls.items()]
+    # one row per valid start and controller (eval_episodes.json): compare start by start
+    names = {"expert": ("nmpc", "expert")} | {f"{a}/{i}": (a, i) for a, i in ctrls}
+    episodes = [dict(gait=gait, action_space=names[n][0], input=names[n][1], device=dev,
+                     seed=cfg.seed, **e)
+                for n, m in res["metrics"].items() for e in episode_rows(m, res["starts"])]
     # Fig. 2 traces: forward velocity over time (mean and std over successful episodes)
     traces = {}
     for name, lg in res["logs"].items():
@@ -532,7 +537,7 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     (run.gait_dir(gait) / "velocity_traces.json").write_text(json.dumps(
         dict(command=float(cfg.velocity), traces=traces)))
     videos = _videos(run, env, gait, res)
-    return dict(seconds=time.perf_counter() - t0, rows=rows, videos=videos)
+    return dict(seconds=time.perf_counter() - t0, rows=rows, episodes=episodes, videos=videos)
 
 
 # a failing policy to show, first of these with a failed episode
@@ -699,8 +704,8 @@ def write_results(run: Run) -> None:
     from experiments.results_io import write_results as write
 
     run.results.mkdir(parents=True, exist_ok=True)
-    tables = {"eval_success": [], "push_recovery": [], "timing": [], "train_time": [],
-              "pipeline_stages": []}
+    tables = {"eval_success": [], "eval_episodes": [], "push_recovery": [], "timing": [],
+              "train_time": [], "pipeline_stages": []}
     dev = device_name()
     for g in run.gaits:
         for stage in STAGES:
@@ -714,6 +719,7 @@ def write_results(run: Run) -> None:
                                                   seconds=round(info["seconds"], 1)))
             if stage == "evaluate":
                 tables["eval_success"] += info["rows"]
+                tables["eval_episodes"] += info.get("episodes", [])  # markers from before: none
             elif stage == "push":
                 tables["push_recovery"] += info["rows"]
             elif stage == "timing":

@@ -204,3 +204,23 @@ def test_side_by_side_trainings_die_with_their_parent():
     assert ok.returncode == 0 and ok.stdout.split() == ["15"], ok.stderr  # SIGTERM
     gone = run("1" if os.getpid() != 1 else "2")
     assert gone.returncode == 1 and "is gone" in gone.stderr
+
+
+def test_results_hold_each_episode_of_an_evaluation_marker(tmp_path):
+    """write_results: eval_episodes.json from the evaluate markers' per-start rows; an
+    older marker without them still gives its eval_success rows."""
+    run = reproduce.Run(reproduce.parse(["--quick", "--gaits", "trot", "bound", "--work",
+                                         str(tmp_path / "w"), "--results", str(tmp_path / "r")]))
+    rate = dict(gait="trot", action_space="pd", input="estimator", n=2, success_rate=0.5)
+    eps = [dict(gait="trot", action_space="pd", input="estimator", episode=i, point=i,
+                success=i == 0, fall_time_s=None if i == 0 else 1.2, v_forward=0.5,
+                min_height=0.2) for i in range(2)]
+    for gait, info in (("trot", dict(seconds=1.0, rows=[rate], episodes=eps)),
+                       ("bound", dict(seconds=1.0, rows=[rate | dict(gait="bound")]))):
+        run.gait_dir(gait).mkdir(parents=True)
+        run.marker(gait, "evaluate").write_text(json.dumps(info))
+    reproduce.write_results(run)
+    got = json.loads((tmp_path / "r" / "eval_episodes.json").read_text())["rows"]
+    assert got == eps
+    rates = json.loads((tmp_path / "r" / "eval_success.json").read_text())["rows"]
+    assert sorted(r["gait"] for r in rates) == ["bound", "trot"]
