@@ -179,8 +179,11 @@ def nominal_points(env, gait: str, path) -> dict:
                 pts = {k: z[k] for k in z.files}
         except (OSError, ValueError) as e:
             _fail(f"--points {path}: unreadable ({e}); delete it to recompute")
-        if str(pts.pop("gait", "")) != gait or set(pts) != {"t", "q", "v", "contact"}:
+        if str(pts.pop("gait", "")) != gait or not {"t", "q", "v", "contact"} <= set(pts):
             _fail(f"--points {path} was not written for gait {gait!r}; use another file")
+        if "tau" not in pts:
+            _fail(f"--points {path} holds no start torques (written before they were "
+                  "recorded); delete it to recompute")
         return pts
     print(f"[eval] nominal {gait} trajectory -> {path}")
     pts = E.nominal_points(env, gait)
@@ -190,7 +193,7 @@ def nominal_points(env, gait: str, path) -> dict:
 
 
 def save_points(path, gait: str, pts: dict) -> None:
-    """Start points {t, q, v, contact} as nominal_points (and --points) reads them."""
+    """Start points {t, q, v, contact, tau} as nominal_points (and --points) reads them."""
     import numpy as np
 
     np.savez(path, gait=np.array(gait), **pts)
@@ -268,7 +271,7 @@ def cmd_evaluate(a) -> None:
 
     try:
         cfg = EvalConfig(gait=a.gait, episodes=a.episodes, seconds=a.seconds, scale=a.scale,
-                         seed=a.seed).resolved()
+                         seed=a.seed, start_torque=a.start_torque).resolved()
     except ValueError as e:
         _fail(str(e))
     commit = meta()["git_commit"]  # the code this run imports (HEAD may move while it runs)
@@ -410,6 +413,10 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--seconds", type=float, default=10.0)
     e.add_argument("--scale", type=float, default=1.0, help="x the collection scales")
     e.add_argument("--seed", type=int, default=12345)
+    e.add_argument("--start-torque", choices=("nominal", "zero"), default="nominal",
+                   help="torques before each start, felt by the first accelerometer reading: "
+                        "the nominal trajectory's, or zero (a limp robot: near free fall, "
+                        "as for datasets collected before start torques)")
     e.add_argument("--points", default=None,
                    help=".npz cache of the nominal start points (written if missing)")
     e.add_argument("--no-expert", action="store_true",

@@ -34,6 +34,24 @@ from mjx_solo import parallel
 from mjx_solo.env import SoloEnv
 
 DEFAULT_VELOCITY = {"trot": 0.5, "bound": 0.3, "jump": 0.0, "stand": 0.0}
+START_TORQUES = ("nominal", "zero")
+
+
+def check_start_torque(value: str, where: str) -> None:
+    if value not in START_TORQUES:
+        raise ValueError(f"{where}.start_torque must be one of {START_TORQUES}, got {value!r}")
+
+
+def start_torques(points: dict, p, how: str) -> np.ndarray:
+    """(len(p), 12) float32 torques before the starts at points p: the nominal
+    trajectory's there (points["tau"]) or zeros."""
+    check_start_torque(how, "start_torque")
+    if how == "zero":
+        return np.zeros((len(p), 12), np.float32)
+    if "tau" not in points:
+        raise ValueError("these start points hold no torques (written before they were "
+                         "recorded): recompute them, or use start_torque 'zero'")
+    return np.asarray(points["tau"], np.float32)[p]
 # the paper's dataset sizes (samples)
 PAPER_SAMPLES = {"trot": 264_450, "jump": 266_350, "bound": 220_500}
 
@@ -57,6 +75,10 @@ class CollectConfig:
     # the recorded action the expert's; 1: the expert drives (Algorithm 1)
     beta: float = 1.0
     learner: str = ""  # what the learner is (a run directory), recorded in the manifest
+    # torques acting just before a rollout's start, which its first accelerometer reading
+    # feels (SoloEnv.reset): "nominal", the nominal trajectory's at the start point;
+    # "zero", a limp robot (near free fall in stance; datasets before this field)
+    start_torque: str = "nominal"
 
     def resolved(self) -> CollectConfig:
         c = self
@@ -74,6 +96,7 @@ class CollectConfig:
                 raise ValueError(f"CollectConfig.{name} must be > 0, got {getattr(c, name)}")
         if not 0.0 <= c.beta <= 1.0:
             raise ValueError(f"CollectConfig.beta must be in [0, 1], got {c.beta}")
+        check_start_torque(c.start_torque, "CollectConfig")
         if c.skip_s < 0 or c.per_point < 1 or c.batch < 1:
             raise ValueError("CollectConfig needs skip_s >= 0, per_point >= 1, batch >= 1")
         c.scales.scaled(c.scale).validate()
@@ -129,8 +152,9 @@ class Collector:
     # ------------------------------------------------------------ nominal
     def nominal(self) -> dict:
         """Start points along the nominal trajectory: t (P,), q (P, 19), v (P, 18),
-        contact (P, 4). The nominal is one unperturbed rollout of the batch function
-        (one graph to compile); raises if the expert falls on it."""
+        contact (P, 4), tau (P, 12) the torque applied at each point. The nominal is one
+        unperturbed rollout of the batch function (one graph to compile); raises if the
+        expert falls on it."""
         c, env = self.config, self.env
         n_skip = int(round(c.skip_s / 0.05))
         n_pts = int(round(c.nominal_s / 0.05))
@@ -140,7 +164,7 @@ class Collector:
         b = c.batch
         q0 = jnp.broadcast_to(jnp.asarray(env.q0, jnp.float32), (b, 19))
         args = (jax.random.split(jax.random.PRNGKey(c.seed), b), jnp.zeros(b), q0,
-                jnp.zeros((b, 18)), jnp.zeros((b, 4)), jnp.zeros(b),
+                jnp.zeros((b, 18)), jnp.zeros((b, 4)), jnp.zeros((b, 12)), jnp.zeros(b),
                 jnp.ones(b))  # beta 1: the expert alone, also for a DAgger collector
         recs, failed, _, plan_contact = jax.device_get(self._batch_fn(
             *parallel.shard_batch(args, self.mesh)))
@@ -151,7 +175,8 @@ class Collector:
         r = np.arange(n_skip, n_skip + n_pts)
         steps = r * self.expert.steps_per_replan
         self.points = dict(t=(r * 0.05).astype(np.float32), q=recs["q"][0, steps],
-                           v=recs["v"][0, steps], contact=plan_contact[0, r])
+                           v=recs["v"][0, steps], contact=plan_contact[0, r],
+                           tau=recs["tau"][0, steps])
         return self.points
 
     # ------------------------------------------------------------ rollouts
@@ -180,13 +205,14 @@ class Collector:
 
         return ln.init(s, jnp.mod(s.t, ln.period) / ln.period), drive
 
-    def _one(self, key, t0, q, v, contact, scale, beta):
-        """One rollout from q (+) scale * perturbation: (records (T, ...), failed by the
-        end of each replan period (R,), start_ok (), planned contacts (R, 4))."""
+    def _one(self, key, t0, q, v, contact, tau0, scale, beta):
+        """One rollout from q (+) scale * perturbation, tau0 (12,) the torques before its
+        start: (records (T, ...), failed by the end of each replan period (R,), start_ok
+        (), planned contacts (R, 4))."""
         k_p, k_env = jax.random.split(key)
         q1, v1, start_ok = P.perturbed_start(self.kin, k_p, q, v, contact, self.scales, scale,
                                              self.config.contact_tol)
-        s = self.env.reset(k_env, q=q1, v=v1).replace(t=t0)
+        s = self.env.reset(k_env, q=q1, v=v1, tau=tau0).replace(t=t0)
         mpc = self.expert.blank(s, self.command)
         _, _, traj = self.expert.rollout(s, mpc, self.command, self.n_replans, 50,
                                          record=self._record,
@@ -206,7 +232,8 @@ class Collector:
         p = (ids // c.per_point) % len(pts["t"])
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(c.seed), i))(ids)
         args = (keys, pts["t"][p], pts["q"][p], pts["v"][p], pts["contact"][p],
-                np.full(c.batch, factor, np.float32), np.full(c.batch, c.beta, np.float32))
+                start_torques(pts, p, c.start_torque), np.full(c.batch, factor, np.float32),
+                np.full(c.batch, c.beta, np.float32))
         args = parallel.shard_batch(jax.tree.map(jnp.asarray, args), self.mesh)
         recs, failed, start_ok, _ = jax.device_get(self._batch_fn(*args))
         keep = ~np.asarray(failed)[:, -1]

@@ -249,10 +249,11 @@ def rollout(ctrl: Controller, state, n_steps: int, log_every: int = 10, record=N
     return state, log, recs
 
 
-def start_state(env: SoloEnv, key, q, v, t0, wrench, t_push):
-    """Env state at q (19,), v (18,) with the clock at t0 and a 1 ms push of wrench (6,)
-    centred on the step at t_push (inf: none)."""
-    s = env.reset(key, q=q, v=v).replace(t=jnp.asarray(t0, jnp.float32))
+def start_state(env: SoloEnv, key, q, v, t0, wrench, t_push, tau0=None):
+    """Env state at q (19,), v (18,) with the clock at t0, a 1 ms push of wrench (6,)
+    centred on the step at t_push (inf: none), and tau0 (12,) the torques acting just
+    before the start (SoloEnv.reset: what the first accelerometer reading feels)."""
+    s = env.reset(key, q=q, v=v, tau=tau0).replace(t=jnp.asarray(t0, jnp.float32))
     return env.with_push(s, wrench, t_push - 0.5 * env.dt, env.dt)
 
 
@@ -270,12 +271,13 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
     """Jitted f(ctrl, starts) -> (Log (B, S, ...), records (B, n_steps, ...)) over B
     episodes, sharded over mesh (default: all local devices; B must divide evenly).
     starts: dict key (B, 2) uint32, q (B, 19), v (B, 18), t0 (B,), wrench (B, 6),
-    t_push (B,). Cached: the same arguments give the same compiled function, and
+    t_push (B,), tau0 (B, 12). Cached: the same arguments give the same compiled function, and
     another controller of the same kind and sizes (other weights) does not recompile."""
     mesh = parallel.batch_mesh() if mesh is None else mesh
 
     def one(ctrl, st):
-        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"])
+        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"],
+                        st["tau0"])
         _, log, recs = rollout(ctrl, s, n_steps, log_every, record)
         return log, recs
 

@@ -45,9 +45,14 @@ class EvalConfig:
     seed: int = 12345  # not collection's seed 0: evaluation starts differ from the data's
     log_every: int = 10  # ms between logged rows (divides 50)
     velocity: float | None = None  # None: the collection default of the gait
+    # torques acting just before a start, felt by the first accelerometer reading
+    # (SoloEnv.reset): "nominal", the nominal trajectory's at the start point, or "zero"
+    # (a limp robot: near free fall, as every start before start torques were recorded)
+    start_torque: str = "nominal"
 
     def resolved(self) -> EvalConfig:
         get_gait(self.gait)  # a clear error for an unknown gait
+        collect.check_start_torque(self.start_torque, "EvalConfig")
         v = collect.DEFAULT_VELOCITY.get(self.gait, 0.3) if self.velocity is None \
             else self.velocity
         if self.episodes < 1 or not self.seconds > 0 or self.scale < 0:
@@ -60,7 +65,7 @@ class EvalConfig:
         if 50 % self.log_every:
             raise ValueError(f"log_every must divide 50, got {self.log_every}")
         return EvalConfig(self.gait, self.episodes, self.seconds, self.scale, self.seed,
-                          self.log_every, float(v))
+                          self.log_every, float(v), self.start_torque)
 
     @property
     def command(self) -> np.ndarray:
@@ -69,7 +74,7 @@ class EvalConfig:
 
 def nominal_points(env: SoloEnv, gait: str, mesh=None) -> dict:
     """Collector(...).nominal() start points t (P,), q (P, 19), v (P, 18), contact (P, 4),
-    with a batch of one robot per device (the nominal is one unperturbed rollout)."""
+    tau (P, 12), with a batch of one robot per device (the nominal is one unperturbed rollout)."""
     mesh = parallel.batch_mesh() if mesh is None else mesh
     c = collect.CollectConfig(gait=gait, batch=mesh.devices.size)
     c = collect.CollectConfig(gait=gait, batch=mesh.devices.size,
@@ -100,11 +105,13 @@ def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
 def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     """Episode starts (numpy): key (N, 2), q (N, 19), v (N, 18), t0 (N,), valid (N,),
     yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push),
-    point (N,) the index of the nominal point each episode starts from."""
+    point (N,) the index of the nominal point each episode starts from, tau0 (N, 12)
+    the torques before the start (cfg.start_torque: the point's nominal ones, or zero)."""
     cfg = cfg.resolved()
     n = cfg.episodes
     ids = np.arange(n)
     p = ids % len(points["t"])
+    tau0 = collect.start_torques(points, p, cfg.start_torque)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(ids)
     fn = _perturb_fn(kinematics(env), collect.CollectConfig(gait=cfg.gait).perturb_scales())
     k, q, v, ok = jax.device_get(fn(
@@ -113,10 +120,10 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(q[:, 3:7])))
     return dict(key=np.asarray(k), q=q, v=v, t0=np.asarray(points["t"][p], np.float32),
                 valid=np.asarray(ok), yaw0=yaw0, wrench=np.zeros((n, 6), np.float32),
-                t_push=np.full(n, np.inf, np.float32), point=p)
+                t_push=np.full(n, np.inf, np.float32), point=p, tau0=tau0)
 
 
-ROLLOUT_KEYS = ("key", "q", "v", "t0", "wrench", "t_push")
+ROLLOUT_KEYS = ("key", "q", "v", "t0", "wrench", "t_push", "tau0")
 
 
 def _device_args(starts: dict, mesh):
@@ -142,7 +149,8 @@ def expert_rollout(expert: MPC.Expert, n_replans: int, log_every: int = 10, mesh
     mesh = parallel.batch_mesh() if mesh is None else mesh
 
     def one(st, command):
-        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"])
+        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"],
+                        st["tau0"])
         _, _, tr = expert.rollout(s, expert.blank(s, command), command, n_replans, log_every)
         return Log(tr.t, tr.q, tr.v, tr.failed)
 

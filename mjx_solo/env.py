@@ -127,8 +127,13 @@ class SoloEnv:
 
     # ------------------------------------------------------------------ reset
     def reset(self, rng: jax.Array, q: jax.Array | None = None,
-              v: jax.Array | None = None, push: Push | None = None) -> EnvState:
-        """State at q (19,), v (18,); if q is None a pose near q0 is sampled."""
+              v: jax.Array | None = None, push: Push | None = None,
+              tau: jax.Array | None = None) -> EnvState:
+        """State at q (19,), v (18,); if q is None a pose near q0 is sampled. tau (12,):
+        the joint torques acting just before the start (clipped to the limit), which the
+        first measurement's accelerometer feels (its reading is the acceleration of the
+        state's forward pass). None: zero torques, a robot gone limp: in stance that reads
+        nearly free fall (|acc| ~0.1-1 m/s² on trot starts, against ~9 one step later)."""
         k_q, k_h, k_s = jax.random.split(rng, 3)
         if q is None:
             cfg = self.config
@@ -139,7 +144,10 @@ class SoloEnv:
             q = check_array("q", q, (C.NQ,))
             q = q.at[3:7].set(q[3:7] / jnp.linalg.norm(q[3:7]))
         v = jnp.zeros(C.NV) if v is None else check_array("v", v, (C.NV,))
-        data = self._data0.replace(qpos=q.astype(jnp.float32), qvel=v.astype(jnp.float32))
+        ctrl = jnp.zeros(C.NU) if tau is None else jnp.clip(
+            check_array("tau", tau, (C.NU,)), -self.torque_limit, self.torque_limit)
+        data = self._data0.replace(qpos=q.astype(jnp.float32), qvel=v.astype(jnp.float32),
+                                   ctrl=ctrl.astype(jnp.float32))
         data = _forward(self.mjx_model, data)
         return EnvState(data=data, sensors=S.init_sensors(self.config.noise, k_s),
                         push=Push.none() if push is None else push,

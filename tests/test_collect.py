@@ -62,6 +62,13 @@ def test_counts_and_perturbed_starts(col, full):
     # starts are perturbed: two rollouts from the same point differ
     q0 = d["q"][:, 0]
     assert np.abs(q0[:, None] - q0[None]).max() > 1e-2
+    # the first accelerometer reading feels the nominal torques before the start, not a
+    # limp robot's near free fall (with zero torques: |acc| 0.1-1 against ~9 a step later)
+    acc = np.linalg.norm(d["meas"][:, :2, :3], axis=-1)
+    step = np.linalg.norm(d["meas"][:, 0, :3] - d["meas"][:, 1, :3], axis=-1)
+    assert acc[:, 0].mean() > 0.75 * acc[:, 1].mean() and step.mean() < 0.25 * acc[:, 1].mean()
+    assert col.points["tau"].shape == (len(col.points["t"]), 12)
+    assert np.abs(col.points["tau"]).max() > 0.1  # the expert's torques, not zeros
 
 
 def test_interrupted_run_resumes_to_the_same_dataset(col, full, tmp_path):
@@ -101,6 +108,8 @@ def test_bad_configurations_raise(env):
         CollectConfig(scale=-1).resolved()
     with pytest.raises(ValueError, match="unknown gait"):
         CollectConfig(gait="hop").resolved()
+    with pytest.raises(ValueError, match="start_torque must be one of"):
+        CollectConfig(start_torque="limp").resolved()
     with pytest.raises(ValueError, match="not divisible"):
         Collector(CollectConfig(batch=3), env)
     with pytest.raises(ValueError, match="must not exceed episode_s"):

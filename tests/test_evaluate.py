@@ -47,7 +47,8 @@ def record(s, meas, carry, tau):
 def points(env):
     # the trot's start at t = 0 (q0, all four feet in stance): the nominal's first point
     return dict(t=np.zeros(1, np.float32), q=np.asarray(env.q0, np.float32)[None],
-                v=np.zeros((1, 18), np.float32), contact=np.ones((1, 4), np.float32))
+                v=np.zeros((1, 18), np.float32), contact=np.ones((1, 4), np.float32),
+                tau=np.zeros((1, 12), np.float32))
 
 
 @pytest.fixture(scope="module")
@@ -307,6 +308,14 @@ def test_bad_inputs_raise(env, tmp_path):
         C.make_controller(env, "trot", "estimator", policy=pol)
     with pytest.raises(ValueError, match="multiple of 0.05"):
         E.EvalConfig(seconds=0.33).resolved()
+    with pytest.raises(ValueError, match="start_torque must be one of"):
+        E.EvalConfig(start_torque="limp").resolved()
+    no_tau = dict(t=np.zeros(1), q=np.asarray(env.q0)[None], v=np.zeros((1, 18)),
+                  contact=np.ones((1, 4)))
+    with pytest.raises(ValueError, match="hold no torques"):
+        E.perturbed_starts(env, no_tau, E.EvalConfig(episodes=2))
+    assert E.perturbed_starts(env, no_tau, E.EvalConfig(episodes=2, start_torque="zero")
+                              )["tau0"].shape == (2, 12)
     with pytest.raises(ValueError, match="unknown gait"):
         E.EvalConfig(gait="hop").resolved()
     with pytest.raises(ValueError, match="force_range"):

@@ -151,7 +151,8 @@ def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
     from learning import cli
 
     pts = dict(t=np.arange(3, dtype=np.float32), q=np.ones((3, 19), np.float32),
-               v=np.zeros((3, 18), np.float32), contact=np.ones((3, 4), np.float32))
+               v=np.zeros((3, 18), np.float32), contact=np.ones((3, 4), np.float32),
+               tau=np.ones((3, 12), np.float32))
     run = reproduce.Run(reproduce.parse(["--quick", "--work", str(tmp_path)]))
     path = run.gait_dir("bound") / "points.npz"
     path.parent.mkdir(parents=True)
@@ -167,6 +168,9 @@ def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
     np.savez(old, **pts)
     assert set(reproduce._points(run, None, "trot")) == set(pts)
     assert set(cli.nominal_points(None, "trot", old)) == set(pts)  # now with its gait
+    cli.save_points(old, "trot", {k: a for k, a in pts.items() if k != "tau"})
+    with pytest.raises(SystemExit, match="no start torques"):  # before start torques
+        cli.nominal_points(None, "trot", old)
 
 
 @pytest.mark.parametrize("slowest,verdict", [(41.0, "yes"), (60.5, "NO")])
