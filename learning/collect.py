@@ -34,6 +34,8 @@ from mjx_solo import parallel
 from mjx_solo.env import SoloEnv
 
 DEFAULT_VELOCITY = {"trot": 0.5, "bound": 0.3, "jump": 0.0, "stand": 0.0}
+# the paper's dataset sizes (samples)
+PAPER_SAMPLES = {"trot": 264_450, "jump": 266_350, "bound": 220_500}
 START_TORQUES = ("nominal", "zero")
 
 
@@ -52,8 +54,6 @@ def start_torques(points: dict, p, how: str) -> np.ndarray:
         raise ValueError("these start points hold no torques (written before they were "
                          "recorded): recompute them, or use start_torque 'zero'")
     return np.asarray(points["tau"], np.float32)[p]
-# the paper's dataset sizes (samples)
-PAPER_SAMPLES = {"trot": 264_450, "jump": 266_350, "bound": 220_500}
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ entry (it jits, through controllers.batched_rollout and expert_rollout).
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -64,8 +64,7 @@ class EvalConfig:
                              f"replans every {KNOT_DT} s), got {self.seconds}")
         if 50 % self.log_every:
             raise ValueError(f"log_every must divide 50, got {self.log_every}")
-        return EvalConfig(self.gait, self.episodes, self.seconds, self.scale, self.seed,
-                          self.log_every, float(v), self.start_torque)
+        return replace(self, velocity=float(v))
 
     @property
     def command(self) -> np.ndarray:
