@@ -53,7 +53,11 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
                       start_window_ms=300, lr_schedule="constant", precise_bn=False,
                       phase_encoding="linear")
-# the options of the networks that read the measurements (the policies keep the defaults)
+# what a train marker records beyond TrainConfig's fields, with the value of a marker
+# from before it existed
+MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear")
+# the options of the networks that read the measurements (the policies keep the defaults,
+# but for the phase encoding: --policy-phase-encoding)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
                    "phase_encoding")
 # learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
@@ -189,6 +193,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="how the estimator and the end-to-end network read the gait phase "
                         "(learning.cli train --phase-encoding; linear: as the paper, circle: "
                         "its sine and cosine, continuous where it wraps)")
+    p.add_argument("--policy-phase-encoding", default="linear", choices=["linear", "circle"],
+                   help="the same for the three policies (linear: as the paper)")
     p.add_argument("--lr-schedule", nargs="+", default=["constant"],
                    metavar="[GAIT=]{constant,cosine}",
                    help="every network's learning rate over its epochs (learning.cli train "
@@ -237,6 +243,7 @@ class Run:
         self._lr_schedule = per_gait(args.lr_schedule, "--lr-schedule", _schedule, "constant")
         self.precise_bn = bool(args.precise_bn)
         self.phase_encoding = str(args.phase_encoding)
+        self.policy_phase_encoding = str(args.policy_phase_encoding)
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -272,14 +279,18 @@ class Run:
 
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms and
-        phase_encoding of a network (the policies read the state: the defaults)."""
-        src = TRAIN_DEFAULTS if network == "policy" else vars(self)
-        return {k: src[k] for k in HISTORY_OPTIONS}
+        phase_encoding of a network (the policies read the state: the defaults, but for
+        --policy-phase-encoding)."""
+        if network == "policy":
+            return {**{k: TRAIN_DEFAULTS[k] for k in HISTORY_OPTIONS},
+                    "phase_encoding": self.policy_phase_encoding}
+        return {k: vars(self)[k] for k in HISTORY_OPTIONS}
 
     def training(self, gait: str) -> dict:
         """What a gait's networks were trained with (its train marker)."""
         return dict(input_noise=self.noise("policy", gait), **self.history("estimator"),
-                    lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn)
+                    lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
+                    policy_phase_encoding=self.policy_phase_encoding)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -758,7 +769,7 @@ def main(argv=None) -> None:
     for g in run.gaits:
         trained = run.done(g, "train")  # the later stages use its networks
         for key, want in run.training(g).items() if trained is not None else ():
-            had = type(want)(trained.get(key, TRAIN_DEFAULTS[key]))  # markers from before
+            had = type(want)(trained.get(key, MARKER_DEFAULTS[key]))  # markers from before
             if had != want:
                 flag = "--" + key.replace("_", "-")
                 how = (f"{'with' if had else 'without'} {flag}" if isinstance(want, bool)

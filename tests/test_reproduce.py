@@ -69,17 +69,24 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
               phase_encoding="linear")] * 3 + \
         [dict(n_hist=20, hist_pool=10, start_oversample=4, start_window_ms=200,
               phase_encoding="circle")] * 2
+    # the policies' phase has an option of its own (default: the paper's linear phase)
+    pol = reproduce.Run(reproduce.parse(["--quick", "--policy-phase-encoding", "circle"]))
+    assert [pol.history(net)["phase_encoding"] for _, net, _ in reproduce.NETWORKS] == \
+        ["circle"] * 3 + ["linear"] * 2
+    assert pol.training("trot")["policy_phase_encoding"] == "circle"
+    assert run.training("trot")["policy_phase_encoding"] == "linear"
     with pytest.raises(ValueError, match="start-oversample"):
         reproduce.Run(reproduce.parse(["--quick", "--start-oversample", "0"]))
     from learning import cli
 
-    for _, net, space in reproduce.NETWORKS:  # every network's options are valid, and a
-        TrainConfig(network=net, action_space=space, **run.history(net))  # process gets them
-        a = cli.parser().parse_args(reproduce.train_args(run, "trot", net, space, tmp_path,
-                                                         tmp_path))
-        assert {k: getattr(a, k) for k in run.history(net)} == run.history(net)
-        assert a.input_noise == run.noise(net, "trot") and a.network == net
-        assert a.lr_schedule == "cosine"
+    for r in (run, pol):
+        for _, net, space in reproduce.NETWORKS:  # every network's options are valid, and
+            TrainConfig(network=net, action_space=space, **r.history(net))  # a process
+            a = cli.parser().parse_args(reproduce.train_args(r, "trot", net, space,  # gets
+                                                             tmp_path, tmp_path))  # them
+            assert {k: getattr(a, k) for k in r.history(net)} == r.history(net)
+            assert a.input_noise == r.noise(net, "trot") and a.network == net
+            assert a.lr_schedule == r.lr_schedule("trot")
     with pytest.raises(ValueError, match="hist-pool must be >= 1"):
         reproduce.Run(reproduce.parse(["--quick", "--hist-pool", "0"]))
     (tmp_path / "trot").mkdir()
@@ -93,6 +100,10 @@ def test_history_reaches_the_measurement_networks_only_and_a_work_dir_keeps_its_
     with pytest.raises(SystemExit, match="trained with --phase-encoding linear, not circle"):
         reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
                         "--phase-encoding", "circle", "--stages", "evaluate"])
+    with pytest.raises(SystemExit,  # a marker from before the option: linear policies
+                       match="trained with --policy-phase-encoding linear, not circle"):
+        reproduce.main(["--quick", "--work", str(tmp_path), "--results", str(tmp_path / "r"),
+                        "--policy-phase-encoding", "circle", "--stages", "evaluate"])
 
 
 def test_epochs_noise_and_schedule_per_gait(tmp_path):
