@@ -257,6 +257,15 @@ def start_state(env: SoloEnv, key, q, v, t0, wrench, t_push, tau0=None):
     return env.with_push(s, wrench, t_push - 0.5 * env.dt, env.dt)
 
 
+# a batch of episode starts: the arguments of start_state, by name (evaluate.perturbed_starts)
+START_KEYS = ("key", "q", "v", "t0", "wrench", "t_push", "tau0")
+
+
+def start_from(env: SoloEnv, st: dict):
+    """start_state from one episode's start {START_KEYS}."""
+    return start_state(env, *(st[k] for k in START_KEYS))
+
+
 def _sharded_with_replicated_first(fn, mesh):
     """jit(shard_map(fn)): the first argument replicated, the others split on axis 0."""
     if mesh.devices.size == 1:
@@ -276,13 +285,11 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
     mesh = parallel.batch_mesh() if mesh is None else mesh
 
     def one(ctrl, st):
-        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"],
-                        st["tau0"])
-        _, log, recs = rollout(ctrl, s, n_steps, log_every, record)
+        _, log, recs = rollout(ctrl, start_from(env, st), n_steps, log_every, record)
         return log, recs
 
     return _sharded_with_replicated_first(jax.vmap(one, in_axes=(None, 0)), mesh)
 
 
 __all__ = ["Controller", "KINDS", "Log", "batched_rollout", "make_controller", "n_hist_of",
-           "rollout", "start_state", "with_estimated", "with_gains"]
+           "START_KEYS", "rollout", "start_from", "start_state", "with_estimated", "with_gains"]

@@ -31,7 +31,7 @@ from centroidal import mpc as MPC
 from centroidal.gaits import KNOT_DT, get_gait
 from learning import collect
 from learning import perturb as P
-from learning.controllers import Controller, Log, batched_rollout, start_state
+from learning.controllers import START_KEYS, Controller, Log, batched_rollout, start_from
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv, quat_yaw
 
@@ -122,11 +122,8 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
                 t_push=np.full(n, np.inf, np.float32), point=p, tau0=tau0)
 
 
-ROLLOUT_KEYS = ("key", "q", "v", "t0", "wrench", "t_push", "tau0")
-
-
 def _device_args(starts: dict, mesh):
-    return parallel.shard_batch({k: jnp.asarray(starts[k]) for k in ROLLOUT_KEYS}, mesh)
+    return parallel.shard_batch({k: jnp.asarray(starts[k]) for k in START_KEYS}, mesh)
 
 
 def run_controller(ctrl: Controller, starts: dict, seconds: float, log_every: int = 10,
@@ -148,8 +145,7 @@ def expert_rollout(expert: MPC.Expert, n_replans: int, log_every: int = 10, mesh
     mesh = parallel.batch_mesh() if mesh is None else mesh
 
     def one(st, command):
-        s = start_state(env, st["key"], st["q"], st["v"], st["t0"], st["wrench"], st["t_push"],
-                        st["tau0"])
+        s = start_from(env, st)
         _, _, tr = expert.rollout(s, expert.blank(s, command), command, n_replans, log_every)
         return Log(tr.t, tr.q, tr.v, tr.failed)
 
