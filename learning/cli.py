@@ -165,9 +165,11 @@ def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None,
     return results_io.write_results(name, kept + rows, Path(out_dir) if out_dir else None)
 
 
-def nominal_points(env, gait: str, path) -> dict:
+def nominal_points(env, gait: str, path, need_tau: bool = True) -> dict:
     """The gait's nominal start points, read from the .npz `path` if it exists (and was
-    written for this gait), else computed (evaluate.nominal_points) and saved there."""
+    written for this gait), else computed (evaluate.nominal_points) and saved there.
+    need_tau: a file without the start torques is refused (evaluations with zero start
+    torques, --start-torque zero, can read one)."""
     import numpy as np
 
     from learning import evaluate as E
@@ -181,7 +183,7 @@ def nominal_points(env, gait: str, path) -> dict:
             _fail(f"--points {path}: unreadable ({e}); delete it to recompute")
         if str(pts.pop("gait", "")) != gait or not {"t", "q", "v", "contact"} <= set(pts):
             _fail(f"--points {path} was not written for gait {gait!r}; use another file")
-        if "tau" not in pts:
+        if need_tau and "tau" not in pts:
             _fail(f"--points {path} holds no start torques (written before they were "
                   "recorded); delete it to recompute")
         return pts
@@ -278,7 +280,8 @@ def cmd_evaluate(a) -> None:
     env = SoloEnv()
     ctrls = build_controllers(env, a.gait, a.policy, a.estimator, a.end_to_end,
                               with_state=not a.no_state)
-    points = nominal_points(env, a.gait, a.points) if a.points else None
+    points = (nominal_points(env, a.gait, a.points, need_tau=a.start_torque == "nominal")
+              if a.points else None)
     try:
         res = evaluate(env, ctrls, cfg, points=points, with_expert=not a.no_expert)
     except ValueError as e:

@@ -182,6 +182,8 @@ def test_start_points_are_readable_by_the_evaluation_cli(tmp_path):
     cli.save_points(old, "trot", {k: a for k, a in pts.items() if k != "tau"})
     with pytest.raises(SystemExit, match="no start torques"):  # before start torques
         cli.nominal_points(None, "trot", old)
+    # zero start torques need none (learning.cli evaluate --start-torque zero)
+    assert "tau" not in cli.nominal_points(None, "trot", old, need_tau=False)
 
 
 @pytest.mark.parametrize("slowest,verdict", [(41.0, "yes"), (60.5, "NO")])
