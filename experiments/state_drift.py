@@ -1,0 +1,186 @@
+"""Which of a policy's state inputs leaves its training distribution before a fall.
+
+    python -m experiments.state_drift --gait bound --policy RUN[@SEED] \\
+        [--estimator RUN] [--points FILE] [--episodes 100] [--seconds 10] \\
+        [--results-dir DIR] [--no-write]
+
+Runs learning.evaluate for the policy on the true state (and, with --estimator, on the
+estimator's state) from the evaluation's perturbed starts, and reads the first 35
+components of the paper's state (height, orientation without yaw, base velocities,
+joint positions and velocities; the feet positions are left out) from the 10 ms logs of
+each episode. Each component is scored in units of the policy's own input normalizer
+(the training data's mean and std), z = (x - mean) / std. For each input and component:
+the mean |z| over the last --window-s before each fall (falling episodes), over the same
+span of the successful episodes' second half, and their ratio; plus the heading change
+and the sideways drift of the base (in the start's heading frame) at the fall or the
+end. Rows {gait, input, component, z_fall, z_success, ratio, n_fall, n_success} go to
+state_drift.json, and the mean |z| of the components that rise most against the time
+before the fall to state_drift.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+NAMES = (["height", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz"]
+         + [f"q_j{i}" for i in range(12)] + [f"v_j{i}" for i in range(12)])
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--gait", required=True)
+    p.add_argument("--policy", required=True, help="policy run directory (DIR or DIR@SEED)")
+    p.add_argument("--estimator", default=None, help="also the policy on this estimator")
+    p.add_argument("--points", default=None, help="nominal start points (.npz), as evaluate")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--window-s", type=float, default=0.5)
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--results-dir", default=None)
+    p.add_argument("--no-write", action="store_true")
+    a = p.parse_args(argv)
+    if a.window_s <= 0 or a.window_s >= a.seconds:
+        p.error("--window-s must be positive and shorter than --seconds")
+    return a
+
+
+def state_from_log(q, v):
+    """(N, S, 19), (N, S, 18) logs -> (N, S, 35): the state vector's first 35 components
+    (mjx_solo.env.SoloEnv.state_vector's layout), and the yaw (N, S)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_solo.env import quat_to_mat, quat_without_yaw, quat_yaw
+
+    def one(qi, vi):
+        rot = quat_to_mat(qi[3:7])
+        return (jnp.concatenate([qi[2:3], quat_without_yaw(qi[3:7]), rot.T @ vi[0:3],
+                                 vi[3:6], qi[7:], vi[6:]]), quat_yaw(qi[3:7]))
+
+    f = jax.jit(jax.vmap(jax.vmap(one)))
+    x, yaw = f(jnp.asarray(q, jnp.float32), jnp.asarray(v, jnp.float32))
+    return np.asarray(x), np.asarray(yaw)
+
+
+def drift_rows(z, t_rel, fall, success, window_s: float) -> list[dict]:
+    """z (N, S, C) scores, t_rel (N, S) time since the start, fall (N,) fall time (NaN:
+    none), success (N,): per component the mean |z| over the window before each fall
+    and over the successful episodes' last window of the same length before the end."""
+    az = np.abs(z)
+    t_end = t_rel.max(1)
+    rows = []
+    fall_mask = np.zeros(z.shape[:2], bool)
+    for i in np.flatnonzero(~success & np.isfinite(fall)):
+        fall_mask[i] = (t_rel[i] > fall[i] - window_s) & (t_rel[i] <= fall[i])
+    ok_mask = success[:, None] & (t_rel > t_end[:, None] - window_s)
+    for c, name in enumerate(NAMES):
+        zf = float(az[..., c][fall_mask].mean()) if fall_mask.any() else float("nan")
+        zs = float(az[..., c][ok_mask].mean()) if ok_mask.any() else float("nan")
+        rows.append(dict(component=name, z_fall=round(zf, 3), z_success=round(zs, 3),
+                         ratio=round(zf / zs, 2) if zs > 0 else float("nan")))
+    return rows
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    from experiments.results_io import RESULTS, markdown_table, write_results
+    from learning import cli
+    from learning.evaluate import EvalConfig, evaluate
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    ctrls = cli.build_controllers(env, args.gait, args.policy, args.estimator)
+    pol, _ = cli.load_network(args.policy, "policy")
+    mean, std = (np.asarray(a)[:35] for a in (pol.in_norm.mean, pol.in_norm.std))
+    points = cli.nominal_points(env, args.gait, args.points) if args.points else None
+    cfg = EvalConfig(gait=args.gait, episodes=args.episodes, seconds=args.seconds,
+                     seed=args.seed)
+    res = evaluate(env, ctrls, cfg, points=points, with_expert=False)
+    valid = np.asarray(res["starts"]["valid"], bool)
+    yaw0 = np.asarray(res["starts"]["yaw0"])
+    rows, curves = [], {}
+    for name in ctrls:
+        log, m = res["logs"][name], res["metrics"][name]
+        q, v = np.asarray(log.q)[valid], np.asarray(log.v)[valid]
+        x, yaw = state_from_log(q, v)
+        z = (x - mean) / std
+        t_rel = np.asarray(log.t)[valid] - np.asarray(res["starts"]["t0"])[valid, None]
+        fall = np.asarray(m["fall_time"], float)[valid]
+        success = np.asarray(m["success"], bool)[valid]
+        n_fall, n_ok = int((~success).sum()), int(success.sum())
+        # heading change and sideways drift in the start's heading frame, at the last
+        # entry before the fall (or the end)
+        last = np.where(np.isfinite(fall),
+                        np.clip(np.searchsorted(t_rel[0], np.nan_to_num(fall)) - 1, 0, None),
+                        t_rel.shape[1] - 1)
+        idx = np.arange(len(last))
+        dyaw = np.degrees(np.angle(np.exp(1j * (yaw[idx, last] - yaw0[valid]))))
+        dp = q[idx, last, :2] - q[:, 0, :2]
+        c, s = np.cos(yaw0[valid]), np.sin(yaw0[valid])
+        side = -s * dp[:, 0] + c * dp[:, 1]
+        for grp, mask in (("fall", ~success), ("success", success)):
+            if mask.any():
+                print(f"[drift] {name} {grp}: heading change |mean| "
+                      f"{np.abs(dyaw[mask]).mean():.1f} deg, sideways "
+                      f"{np.abs(side[mask]).mean():.3f} m (n {int(mask.sum())})")
+        rr = drift_rows(z, t_rel, fall, success, args.window_s)
+        extra = dict(gait=args.gait, input=name, n_fall=n_fall, n_success=n_ok,
+                     heading_change_fall_deg=round(float(np.abs(dyaw[~success]).mean()), 2)
+                     if n_fall else None,
+                     heading_change_success_deg=round(float(np.abs(dyaw[success]).mean()), 2)
+                     if n_ok else None,
+                     sideways_fall_m=round(float(np.abs(side[~success]).mean()), 4)
+                     if n_fall else None,
+                     sideways_success_m=round(float(np.abs(side[success]).mean()), 4)
+                     if n_ok else None)
+        rows += [dict(extra, **r) for r in rr]
+        print(f"[drift] {name}: {n_fall} falls, {n_ok} successes of {len(success)} valid")
+        top = sorted(rr, key=lambda r: -(r["ratio"] if np.isfinite(r["ratio"]) else 0))[:6]
+        print(markdown_table(top, ["component", "z_fall", "z_success", "ratio"]))
+        # mean |z| against the time before the fall, for the plot
+        bins = np.arange(-3.0, 0.001, 0.1)
+        fi = np.flatnonzero(~success & np.isfinite(fall))
+        if len(fi):
+            curves[name] = {}
+            for r in top[:4]:
+                ci = NAMES.index(r["component"])
+                ys = []
+                for b0 in bins[:-1]:
+                    sel = np.concatenate([np.abs(z[i, (t_rel[i] - fall[i] > b0)
+                                                   & (t_rel[i] - fall[i] <= b0 + 0.1), ci])
+                                          for i in fi])
+                    ys.append(float(sel.mean()) if sel.size else np.nan)
+                curves[name][r["component"]] = (bins[:-1] + 0.05, ys)
+    if args.no_write:
+        return
+    out = Path(args.results_dir) if args.results_dir else RESULTS
+    path = write_results("state_drift", rows, out_dir=out, policy=args.policy,
+                         estimator=args.estimator)
+    print(f"wrote {path}")
+    if curves:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 3.5), squeeze=False)
+        for ax, (name, cs) in zip(axes[0], curves.items()):
+            for comp, (tx, ys) in cs.items():
+                ax.plot(tx, ys, label=comp)
+            ax.set_xlabel("time to the fall [s]")
+            ax.set_ylabel("mean |z| (training std)")
+            ax.set_title(f"{args.gait}, policy on {name}")
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "state_drift.png", dpi=110)
+        print(f"wrote {out / 'state_drift.png'}")
+
+
+if __name__ == "__main__":
+    main()

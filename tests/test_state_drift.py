@@ -1,0 +1,32 @@
+"""experiments.state_drift: the state read from the logs is the env's state vector, and
+the drift scores compare the window before each fall with the successes' last one."""
+
+import jax
+import numpy as np
+
+from experiments import state_drift as D
+
+
+def test_state_from_log_is_the_state_vector(env):
+    s = env.reset(jax.random.PRNGKey(3))
+    q, v = np.asarray(s.data.qpos), np.asarray(s.data.qvel)
+    v = v + np.linspace(-0.5, 0.5, 18)  # a moving base: the frame change matters
+    s = s.replace(data=s.data.replace(qvel=v))
+    x, yaw = D.state_from_log(q[None, None], v[None, None])
+    ref = np.asarray(env.state_vector(s))[:35]
+    np.testing.assert_allclose(x[0, 0], ref, atol=1e-5)
+    assert x.shape == (1, 1, len(D.NAMES)) and yaw.shape == (1, 1)
+
+
+def test_drift_rows_score_the_window_before_each_fall():
+    t = np.tile(np.arange(1, 101) * 0.01, (3, 1))  # 1 s at 10 ms
+    z = np.zeros((3, 100, len(D.NAMES)))
+    z[0, 60:80, 5] = 4.0  # episode 0 falls at 0.8 s, vx off in the 0.2 s before
+    z[1, :, 5] = 1.0  # a success, vx at 1 std all along
+    z[2, 90:, 5] = 2.0  # another success, 2 std over its last 0.1 s
+    fall = np.array([0.8, np.nan, np.nan])
+    rows = {r["component"]: r for r in D.drift_rows(z, t, fall, np.array([False, True, True]),
+                                                    window_s=0.2)}
+    assert rows["vx"]["z_fall"] == 4.0
+    assert rows["vx"]["z_success"] == 1.0  # (20 x 1 + 10 x 0 + 10 x 2) / 40
+    assert rows["vx"]["ratio"] == 4.0 and rows["height"]["z_fall"] == 0.0
