@@ -13,9 +13,11 @@ each episode. Each component is scored in units of the policy's own input normal
 the mean |z| over the last --window-s before each fall (falling episodes), over the same
 span of the successful episodes' second half, and their ratio; plus the heading change
 and the sideways drift of the base (in the start's heading frame) at the fall or the
-end. Rows {gait, input, component, z_fall, z_success, ratio, n_fall, n_success} go to
-state_drift.json, and the mean |z| of the components that rise most against the time
-before the fall to state_drift.png.
+end. `--blind C [C ...]` (an ablation) adds the policy on the true state with those
+components held at their training mean (input "state, blind to C"): whether the loop
+through them is what diverges. Rows {gait, input, component, z_fall, z_success, ratio,
+n_fall, n_success, success_rate} go to state_drift.json, and the mean |z| of the
+components that rise most against the time before the fall to state_drift.png.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--window-s", type=float, default=0.5)
     p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--blind", nargs="+", default=[], choices=NAMES, metavar="COMPONENT",
+                   help="also the policy on the state with these held at the training mean")
     p.add_argument("--results-dir", default=None)
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
@@ -68,6 +72,14 @@ def state_from_log(q, v):
     return np.asarray(x), np.asarray(yaw)
 
 
+def blind(pol, components):
+    """The policy Predictor with the given state components held at their training mean:
+    their input std scaled by 1e9, so (x - mean) / std is 0 for any value."""
+    idx = np.array([NAMES.index(c) for c in components])
+    std = pol.in_norm.std.at[idx].multiply(1e9)
+    return pol.replace(in_norm=pol.in_norm.replace(std=std))
+
+
 def drift_rows(z, t_rel, fall, success, window_s: float) -> list[dict]:
     """z (N, S, C) scores, t_rel (N, S) time since the start, fall (N,) fall time (NaN:
     none), success (N,): per component the mean |z| over the window before each fall
@@ -91,12 +103,16 @@ def main(argv=None) -> None:
     args = parse(argv)
     from experiments.results_io import RESULTS, markdown_table, write_results
     from learning import cli
+    from learning.controllers import make_controller
     from learning.evaluate import EvalConfig, evaluate
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
     ctrls = cli.build_controllers(env, args.gait, args.policy, args.estimator)
-    pol, _ = cli.load_network(args.policy, "policy")
+    pol, pcfg = cli.load_network(args.policy, "policy")
+    if args.blind:
+        ctrls[f"state, blind to {' '.join(args.blind)}"] = make_controller(
+            env, args.gait, "state", pcfg.action_space, policy=blind(pol, args.blind))
     mean, std = (np.asarray(a)[:35] for a in (pol.in_norm.mean, pol.in_norm.std))
     points = cli.nominal_points(env, args.gait, args.points) if args.points else None
     cfg = EvalConfig(gait=args.gait, episodes=args.episodes, seconds=args.seconds,
@@ -131,6 +147,7 @@ def main(argv=None) -> None:
                       f"{np.abs(side[mask]).mean():.3f} m (n {int(mask.sum())})")
         rr = drift_rows(z, t_rel, fall, success, args.window_s)
         extra = dict(gait=args.gait, input=name, n_fall=n_fall, n_success=n_ok,
+                     success_rate=round(n_ok / len(success), 4),
                      heading_change_fall_deg=round(float(np.abs(dyaw[~success]).mean()), 2)
                      if n_fall else None,
                      heading_change_success_deg=round(float(np.abs(dyaw[success]).mean()), 2)

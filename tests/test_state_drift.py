@@ -30,3 +30,22 @@ def test_drift_rows_score_the_window_before_each_fall():
     assert rows["vx"]["z_fall"] == 4.0
     assert rows["vx"]["z_success"] == 1.0  # (20 x 1 + 10 x 0 + 10 x 2) / 40
     assert rows["vx"]["ratio"] == 4.0 and rows["height"]["z_fall"] == 0.0
+
+
+def test_blind_components_read_as_the_training_mean():
+    import jax.numpy as jnp
+
+    from learning import networks
+    from learning.normalize import Normalizer
+
+    net, d_in, d_out = networks.make_network("policy", "pd", 1, policy_hidden=(8,))
+    v = networks.init_variables(net, d_in, jax.random.PRNGKey(0))
+    mean = jnp.linspace(0.0, 1.0, d_in)
+    pol = networks.Predictor(net, v, Normalizer(mean, jnp.full(d_in, 0.5)),
+                             Normalizer.identity(d_out))
+    b = D.blind(pol, ["vy", "wx"])
+    x = np.asarray(mean) + 0.3
+    moved = x.copy()
+    moved[[6, 8]] += 100.0  # vy, wx: state indices 6 and 8
+    np.testing.assert_allclose(b(jnp.asarray(moved)), b(jnp.asarray(x)), atol=1e-5)
+    assert np.abs(np.asarray(pol(jnp.asarray(moved)) - pol(jnp.asarray(x)))).max() > 1e-3
