@@ -29,29 +29,34 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 ALL_NETWORKS = ["policy_torque", "policy_structured", "policy_pd", "estimator", "end_to_end"]
 
-# name -> (module, arguments on a GPU, arguments on a CPU, default limit in seconds), in
-# the default order; on a CPU the scripts' own small sizes where they have them
-STEPS: dict[str, tuple[str, list[str], list[str], int]] = {
-    "train": ("experiments.bench_train",
-              ["--networks", *ALL_NETWORKS, "--unrolls", "8", "--vmapped", "1",
-               "--epochs", "2"],
-              ["--networks", *ALL_NETWORKS, "--unrolls", "8", "--vmapped", "1",
-               "--samples", "20000", "--epochs", "2"], 200),
-    "mpc": ("experiments.bench_mpc", ["--gaits", "trot", "--batches", "1", "4096", "8192"],
-            ["--gaits", "trot"], 150),
-    "collect": ("experiments.bench_collect", ["--gaits", "trot"], ["--gaits", "trot"], 120),
-    "train_vmap": ("experiments.bench_train",
-                   ["--networks", "policy_pd", "--unrolls", "1", "--vmapped", "1", "5",
-                    "--epochs", "2"],
-                   ["--networks", "policy_pd", "--unrolls", "1", "--vmapped", "1", "5",
-                    "--samples", "20000", "--epochs", "2"], 120),
-    "mpc_gaits": ("experiments.bench_mpc", ["--gaits", "jump", "bound"],
-                  ["--gaits", "jump", "bound"], 200),
-    "centroidal": ("experiments.bench_centroidal", [], [], 150),
-    "sim": ("experiments.bench_sim", [], [], 150),
+
+class Step(NamedTuple):
+    module: str
+    args: list[str]  # on every device
+    limit_s: int  # default limit
+    gpu: tuple[str, ...] = ()  # added on a GPU: the paper's sizes and the issues' batches
+    cpu: tuple[str, ...] = ()  # added on a CPU (elsewhere the scripts' own small sizes)
+
+
+CPU_TRAIN = ("--samples", "20000")
+# in the default order
+STEPS: dict[str, Step] = {
+    "train": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls", "8",
+                                              "--vmapped", "1", "--epochs", "2"], 200,
+                  cpu=CPU_TRAIN),
+    "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 150,
+                gpu=("--batches", "1", "4096", "8192")),
+    "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 120),
+    "train_vmap": Step("experiments.bench_train", ["--networks", "policy_pd", "--unrolls", "1",
+                                                   "--vmapped", "1", "5", "--epochs", "2"],
+                       120, cpu=CPU_TRAIN),
+    "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
+    "centroidal": Step("experiments.bench_centroidal", [], 150),
+    "sim": Step("experiments.bench_sim", [], 150),
 }
 
 
@@ -69,7 +74,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--log-dir", default=None)
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
-    a.limits = {k: v[3] for k, v in STEPS.items()}
+    a.limits = {k: v.limit_s for k, v in STEPS.items()}
     for item in a.timeout:
         name, sep, val = item.partition("=")
         if not sep or name not in STEPS:
@@ -145,9 +150,9 @@ def main(argv=None) -> None:
     on_cpu = dev.startswith("cpu")
     steps = []
     for name in args.steps:
-        module, gpu_args, cpu_args, _ = STEPS[name]
-        cmd = [sys.executable, "-m", module, *(cpu_args if on_cpu else gpu_args)]
-        if module == "experiments.bench_train" and args.label:
+        st = STEPS[name]
+        cmd = [sys.executable, "-m", st.module, *st.args, *(st.cpu if on_cpu else st.gpu)]
+        if st.module == "experiments.bench_train" and args.label:
             cmd += ["--label", args.label]
         steps.append((name, cmd, args.limits[name]))
     print(f"[bench_all] device {dev}; budget {args.budget_s:.0f} s; steps {args.steps}")

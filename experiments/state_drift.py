@@ -56,18 +56,13 @@ def parse(argv=None) -> argparse.Namespace:
 
 def state_from_log(q, v):
     """(N, S, 19), (N, S, 18) logs -> (N, S, 35): the state vector's first 35 components
-    (mjx_solo.env.SoloEnv.state_vector's layout), and the yaw (N, S)."""
+    (mjx_solo.env.state_from_qv), and the yaw (N, S)."""
     import jax
     import jax.numpy as jnp
 
-    from mjx_solo.env import quat_to_mat, quat_without_yaw, quat_yaw
+    from mjx_solo.env import quat_yaw, state_from_qv
 
-    def one(qi, vi):
-        rot = quat_to_mat(qi[3:7])
-        return (jnp.concatenate([qi[2:3], quat_without_yaw(qi[3:7]), rot.T @ vi[0:3],
-                                 vi[3:6], qi[7:], vi[6:]]), quat_yaw(qi[3:7]))
-
-    f = jax.jit(jax.vmap(jax.vmap(one)))
+    f = jax.jit(jax.vmap(jax.vmap(lambda qi, vi: (state_from_qv(qi, vi), quat_yaw(qi[3:7])))))
     x, yaw = f(jnp.asarray(q, jnp.float32), jnp.asarray(v, jnp.float32))
     return np.asarray(x), np.asarray(yaw)
 
@@ -140,22 +135,16 @@ def main(argv=None) -> None:
         dp = q[idx, last, :2] - q[:, 0, :2]
         c, s = np.cos(yaw0[valid]), np.sin(yaw0[valid])
         side = -s * dp[:, 0] + c * dp[:, 1]
-        for grp, mask in (("fall", ~success), ("success", success)):
-            if mask.any():
-                print(f"[drift] {name} {grp}: heading change |mean| "
-                      f"{np.abs(dyaw[mask]).mean():.1f} deg, sideways "
-                      f"{np.abs(side[mask]).mean():.3f} m (n {int(mask.sum())})")
-        rr = drift_rows(z, t_rel, fall, success, args.window_s)
         extra = dict(gait=args.gait, input=name, n_fall=n_fall, n_success=n_ok,
-                     success_rate=round(n_ok / len(success), 4),
-                     heading_change_fall_deg=round(float(np.abs(dyaw[~success]).mean()), 2)
-                     if n_fall else None,
-                     heading_change_success_deg=round(float(np.abs(dyaw[success]).mean()), 2)
-                     if n_ok else None,
-                     sideways_fall_m=round(float(np.abs(side[~success]).mean()), 4)
-                     if n_fall else None,
-                     sideways_success_m=round(float(np.abs(side[success]).mean()), 4)
-                     if n_ok else None)
+                     success_rate=round(n_ok / len(success), 4))
+        for grp, mask in (("fall", ~success), ("success", success)):
+            h = round(float(np.abs(dyaw[mask]).mean()), 2) if mask.any() else None
+            w = round(float(np.abs(side[mask]).mean()), 4) if mask.any() else None
+            extra |= {f"heading_change_{grp}_deg": h, f"sideways_{grp}_m": w}
+            if mask.any():
+                print(f"[drift] {name} {grp}: heading change |mean| {h:.1f} deg, sideways "
+                      f"{w:.3f} m (n {int(mask.sum())})")
+        rr = drift_rows(z, t_rel, fall, success, args.window_s)
         rows += [dict(extra, **r) for r in rr]
         print(f"[drift] {name}: {n_fall} falls, {n_ok} successes of {len(success)} valid")
         top = sorted(rr, key=lambda r: -(r["ratio"] if np.isfinite(r["ratio"]) else 0))[:6]

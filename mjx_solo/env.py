@@ -104,6 +104,16 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     ])
 
 
+def state_from_qv(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+    """(35,) the components of SoloEnv.state_vector that qpos (19,) and qvel (18,) give
+    alone, all but the feet: [0] height, [1:5] orientation without yaw, [5:11] base
+    linear (base frame) and angular velocity, [11:23] joint positions, [23:35] joint
+    velocities."""
+    rot = quat_to_mat(qpos[3:7])
+    return jnp.concatenate([qpos[2:3], quat_without_yaw(qpos[3:7]), rot.T @ qvel[0:3],
+                            qvel[3:6], qpos[7:], qvel[6:]])
+
+
 class SoloEnv:
     """Static part of the environment: MuJoCo/MJX models, ids and configuration."""
 
@@ -213,14 +223,11 @@ class SoloEnv:
                  (world frame rotated by the base yaw)
         """
         d = state.data
-        quat = d.qpos[3:7]
-        yaw = quat_yaw(quat)
+        yaw = quat_yaw(d.qpos[3:7])
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         rel = self.foot_positions(state)[:, :2] - d.qpos[None, 0:2]
         rel_h = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
-        return jnp.concatenate([d.qpos[2:3], quat_without_yaw(quat),
-                                self.base_velocity_local(state),
-                                d.qpos[7:], d.qvel[6:], rel_h.reshape(-1)])
+        return jnp.concatenate([state_from_qv(d.qpos, d.qvel), rel_h.reshape(-1)])
 
     # ---------------------------------------------------------------- contact
     def _contact_active(self, state: EnvState, geom_ids: jax.Array) -> jax.Array:

@@ -48,6 +48,6 @@ def test_options(capsys):
             B.parse(bad)
         assert msg in capsys.readouterr().err
     # every step names a runnable benchmark module with arguments for both devices
-    for module, gpu, cpu, limit in B.STEPS.values():
-        assert module.startswith("experiments.bench_") and limit > 0
-        assert isinstance(gpu, list) and isinstance(cpu, list)
+    for st in B.STEPS.values():
+        assert st.module.startswith("experiments.bench_") and st.limit_s > 0
+        assert isinstance(st.gpu, tuple) and isinstance(st.cpu, tuple)
