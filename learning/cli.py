@@ -226,7 +226,7 @@ def cmd_train(a) -> None:
               input_noise=a.input_noise, start_oversample=a.start_oversample,
               start_window_ms=a.start_window_ms, precise_bn=a.precise_bn,
               state_from=a.state_from or "", start_restarts=a.start_restarts,
-              phase_encoding=a.phase_encoding)
+              phase_encoding=a.phase_encoding, vector_floor=a.vector_floor)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -390,6 +390,10 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--phase-encoding", default="linear", choices=["linear", "circle"],
                    help="circle: the phase as [sin, cos] of 2 pi phase, continuous where "
                         "it wraps")
+    t.add_argument("--vector-floor", type=float, default=0.0, metavar="FRACTION",
+                   help="policy: inside the base linear and the base angular velocity, no "
+                        "component's input std below FRACTION of the vector's largest "
+                        "(a sagittal gait's near-constant sideways velocity)")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

@@ -42,6 +42,21 @@ class Normalizer:
         std = np.where(std > abs_floor + rel_floor * np.abs(mean), std, 1.0)
         return cls(jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32))
 
+    def floor_within(self, groups, fraction: float) -> Normalizer:
+        """A copy where, inside each group of features (index sequences, e.g. the three
+        components of one vector quantity), no std is below fraction x the group's
+        largest: such a feature is amplified at most 1 / fraction times more than the
+        group's widest. fraction 0: unchanged."""
+        if not 0 <= fraction <= 1:
+            raise ValueError(f"floor_within: fraction must be in [0, 1], got {fraction}")
+        std = np.asarray(self.std, np.float64).copy()
+        for g in groups:
+            g = np.asarray(g, int)
+            if g.size == 0 or g.min() < 0 or g.max() >= std.shape[-1]:
+                raise ValueError(f"floor_within: group {g.tolist()} outside 0..{std.shape[-1] - 1}")
+            std[g] = np.maximum(std[g], fraction * std[g].max())
+        return Normalizer(self.mean, jnp.asarray(std, jnp.float32))
+
     @classmethod
     def identity(cls, d: int) -> Normalizer:
         return cls(jnp.zeros(d, jnp.float32), jnp.ones(d, jnp.float32))

@@ -102,6 +102,14 @@ class TrainConfig:
     # "linear" (the paper: the phase in [0, 1) as one input) or "circle" ([sin, cos] of
     # 2 pi phase: no jump where the phase wraps from 1 to 0).
     phase_encoding: str = "linear"
+    # policy only, beyond the paper: inside each 3-vector of the state input (base linear
+    # velocity, base angular velocity: VECTOR_GROUPS) no component's input std below this
+    # fraction of the vector's largest (Normalizer.floor_within). A gait in the sagittal
+    # plane (bound, jump) has a sideways velocity of std 2 mm/s beside 9 cm/s forward:
+    # without a floor a 5 cm/s drift reaches the policy as 24 std, where no training
+    # sample is (experiments.state_drift); input_noise, in these stds, widens with it.
+    # 0: none (the paper).
+    vector_floor: float = 0.0
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist,
@@ -125,6 +133,10 @@ class TrainConfig:
                              f"for a policy, not a {self.network} network")
         if not self.input_noise >= 0:
             raise ValueError(f"TrainConfig.input_noise must be >= 0, got {self.input_noise}")
+        if not 0 <= self.vector_floor <= 1 or (self.vector_floor and self.network != "policy"):
+            raise ValueError(f"TrainConfig.vector_floor must be in [0, 1], and 0 for a "
+                             f"{self.network} network (it floors the state input of a "
+                             f"policy), got {self.vector_floor}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
             raise ValueError(f"need 0 < test_fraction < 1 and lr > 0, got "
                              f"{self.test_fraction}, {self.lr}")
@@ -151,6 +163,9 @@ class TrainConfig:
 
 
 LR_SCHEDULES = ("constant", "cosine")
+# the state's 3-vectors (mjx_solo.env.SoloEnv.state_vector): base linear velocity and
+# base angular velocity, base frame (TrainConfig.vector_floor)
+VECTOR_GROUPS = ((5, 6, 7), (8, 9, 10))
 
 
 def lr_scale(schedule: str, epoch: int, epochs: int) -> float:
@@ -283,6 +298,8 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
         raise ValueError(f"groups {groups} do not add up to the {x.shape[0]} rollouts")
     tr, te = split_groups(groups, config.test_fraction, config.split_seed)
     in_n, out_n = Normalizer.fit(x[tr]), Normalizer.fit(y[tr])
+    if config.vector_floor:
+        in_n = in_n.floor_within(VECTOR_GROUPS, config.vector_floor)
     if norms is not None and not check_norms:
         in_n, out_n = norms
     elif norms is not None:  # resume: the saved ones, if this is the same data

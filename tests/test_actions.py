@@ -113,3 +113,16 @@ def test_normalizer_round_trip_and_floor():
         Normalizer.fit(np.array([[np.nan, 1.0]]))
     with pytest.raises(ValueError, match="Normalizer"):
         Normalizer.from_json({"mean": [0.0]})
+
+
+def test_normalizer_floor_within_groups():
+    n = Normalizer(np.zeros(6, np.float32), np.array([0.1, 0.002, 0.09, 3.0, 0.05, 0.5],
+                                                     np.float32))
+    f = n.floor_within([(0, 1, 2), (3, 4)], 0.25)
+    # (0, 1, 2): the largest 0.1 gives a floor of 0.025; (3, 4): 0.75; feature 5 alone
+    np.testing.assert_allclose(f.std, [0.1, 0.025, 0.09, 3.0, 0.75, 0.5], rtol=1e-6)
+    np.testing.assert_array_equal(f.mean, n.mean)
+    np.testing.assert_array_equal(n.floor_within([(0, 1, 2)], 0.0).std, n.std)
+    for groups, frac in (([(0, 6)], 0.5), ([(0, 1)], 1.5), ([(0, 1)], -0.1)):
+        with pytest.raises(ValueError, match="floor_within"):
+            n.floor_within(groups, frac)

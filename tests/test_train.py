@@ -283,6 +283,30 @@ def test_start_oversample_repeats_each_training_rollouts_first_steps(data):
             replace(TINY, **bad)
 
 
+def test_vector_floor_widens_the_small_components_of_the_state_vectors(data):
+    """vector_floor: the policy's input std of vy (scaled down to 1/100 here) is floored
+    at the fraction of its vector's largest; every other input and the targets keep
+    their statistics, and the training inputs are those of that normalizer."""
+    small = {**data, "state": data["state"].copy()}
+    small["state"][..., 6] *= 0.01
+    d0, in0, out0, *_ = T.prepare(TINY, small)
+    cfg = replace(TINY, vector_floor=0.25)
+    d, in_n, out_n, *_ = T.prepare(cfg, small)
+    std0, std = np.asarray(in0.std), np.asarray(in_n.std)
+    assert std0[6] < 0.02 * std0[5:8].max()
+    assert std[6] == pytest.approx(0.25 * std0[5:8].max(), rel=1e-6)
+    keep = np.arange(44) != 6
+    np.testing.assert_array_equal(std[keep], std0[keep])
+    np.testing.assert_array_equal(out_n.std, out0.std)
+    x = T.inputs_targets(cfg, small)[0]
+    first = T.split_rollouts(20, 0.1, cfg.split_seed)[0][0]  # training rows start with it
+    np.testing.assert_allclose(in_n.invert(np.asarray(d.x_train[:50])), x[first],
+                               rtol=1e-5, atol=1e-5)
+    for bad in (dict(vector_floor=1.5), dict(vector_floor=0.25, network="estimator")):
+        with pytest.raises(ValueError, match="vector_floor"):
+            replace(TINY, **bad)
+
+
 def test_start_restarts_add_cold_starts_inside_the_training_rollouts(data):
     """Windows from drawn steps, as rollouts of their own: the history of a window's
     first step is its first measurement repeated (a closed-loop start there)."""
