@@ -5,7 +5,7 @@
     python -m experiments.reproduce --gaits trot --stages collect train
     python -m experiments.reproduce --epochs 60 jump=200 --input-noise 1.0 trot=0.1
 
---epochs, --input-noise and --lr-schedule take one value for every gait and GAIT=VALUE
+--epochs, --input-noise, --vector-floor and --lr-schedule take one value for every gait and GAIT=VALUE
 items for one gait each (the recipes that reached the 95% on a 2-core CPU differ: trot
 wants input noise 0.1, jump 1.0 and more epochs).
 
@@ -52,7 +52,7 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 # from before an option existed was trained with its default)
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
                       start_window_ms=300, lr_schedule="constant", precise_bn=False,
-                      phase_encoding="linear")
+                      phase_encoding="linear", vector_floor=0.0)
 # what a train marker records beyond TrainConfig's fields, with the value of a marker
 # from before it existed
 MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear")
@@ -102,6 +102,13 @@ def _noise(text: str) -> float:
     x = float(text)
     if not x >= 0:  # NaN too
         raise ValueError(f"input noise must be >= 0, got {text}")
+    return x
+
+
+def _floor(text: str) -> float:
+    x = float(text)
+    if not 0 <= x <= 1:  # NaN too
+        raise ValueError(f"vector floor must be in [0, 1], got {text}")
     return x
 
 
@@ -177,6 +184,11 @@ def parse(argv=None) -> argparse.Namespace:
                         "training is 0): robustness to the estimator's errors; X for every gait, "
                         "GAIT=X for one. A work directory holds the value it was trained "
                         "with: use another --work for another")
+    p.add_argument("--vector-floor", nargs="+", default=["0.0"], metavar="[GAIT=]F",
+                   help="the policies' state input: inside the base linear and angular "
+                        "velocity no input std below F x the vector's largest (learning.cli "
+                        "train --vector-floor; not in the paper: 0); F for every gait, "
+                        "GAIT=F for one")
     p.add_argument("--n-hist", type=int, default=10,
                    help="measurement blocks in the estimator's and the end-to-end network's "
                         "history input (the paper: 10)")
@@ -231,6 +243,7 @@ class Run:
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
         self._input_noise = per_gait(args.input_noise, "--input-noise", _noise, 0.0)
+        self._vector_floor = per_gait(args.vector_floor, "--vector-floor", _floor, 0.0)
         self.n_hist, self.hist_pool = int(args.n_hist), int(args.hist_pool)
         if self.n_hist < 1 or self.hist_pool < 1:
             raise ValueError(f"--n-hist and --hist-pool must be >= 1, got {args.n_hist}, "
@@ -277,6 +290,12 @@ class Run:
         return self._input_noise.get(gait, self._input_noise[None]) if network == "policy" \
             else 0.0
 
+    def vector_floor(self, network: str, gait: str) -> float:
+        """TrainConfig.vector_floor of a network on a gait: --vector-floor for the
+        policies (it floors their state input), 0 for the others."""
+        return self._vector_floor.get(gait, self._vector_floor[None]) if network == "policy" \
+            else 0.0
+
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms and
         phase_encoding of a network (the policies read the state: the defaults, but for
@@ -288,7 +307,8 @@ class Run:
 
     def training(self, gait: str) -> dict:
         """What a gait's networks were trained with (its train marker)."""
-        return dict(input_noise=self.noise("policy", gait), **self.history("estimator"),
+        return dict(input_noise=self.noise("policy", gait),
+                    vector_floor=self.vector_floor("policy", gait), **self.history("estimator"),
                     lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
                     policy_phase_encoding=self.policy_phase_encoding)
 
@@ -337,6 +357,7 @@ def stage_train(run: Run, gait: str) -> dict:
         cfg = train.TrainConfig(network=network, action_space=space, epochs=epochs,
                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
                                 input_noise=run.noise(network, gait),
+                                vector_floor=run.vector_floor(network, gait),
                                 lr_schedule=run.lr_schedule(gait), precise_bn=run.precise_bn,
                                 **run.history(network))
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
@@ -429,6 +450,7 @@ def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
             "--epochs", str(run.epochs(gait)), "--batch-size", str(s.batch_size),
             "--seeds", str(run.seed), "--unroll", str(s.unroll),
             "--input-noise", str(run.noise(network, gait)),
+            "--vector-floor", str(run.vector_floor(network, gait)),
             "--lr-schedule", run.lr_schedule(gait), *(["--precise-bn"] if run.precise_bn else []),
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]

@@ -115,7 +115,7 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
     run = reproduce.Run(reproduce.parse([
         "--gaits", "trot", "jump", "bound", "--work", str(tmp_path), "--epochs", "60",
         "jump=200", "--input-noise", "trot=0.1", "1.0", "--lr-schedule", "jump=cosine",
-        "--precise-bn"]))
+        "--precise-bn", "--vector-floor", "bound=0.25"]))
     want = {"trot": (60, 0.1, "constant"), "jump": (200, 1.0, "cosine"),
             "bound": (60, 1.0, "constant")}
     for g, (epochs, noise, sched) in want.items():
@@ -127,6 +127,12 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
                                                          tmp_path))
         assert (a.epochs, a.input_noise, a.lr_schedule) == want[g] and a.precise_bn
         assert run.training(g)["precise_bn"] is True
+        floor = 0.25 if g == "bound" else 0.0  # the policies' only
+        assert run.vector_floor("policy", g) == a.vector_floor == floor
+        assert run.training(g)["vector_floor"] == floor and run.vector_floor("estimator", g) == 0
+        a = cli.parser().parse_args(reproduce.train_args(run, g, "estimator", "pd", tmp_path,
+                                                         tmp_path))
+        assert a.vector_floor == 0.0
     paper = reproduce.Run(reproduce.parse(["--input-noise", "bound=0.5"]))
     assert paper.epochs("jump") == reproduce.PAPER.epochs and paper.noise("policy", "trot") == 0
     assert paper.noise("policy", "bound") == 0.5 and paper.lr_schedule("trot") == "constant"
@@ -135,6 +141,7 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
                      (["--epochs", "jump=2.5"], "--epochs jump=2.5: invalid literal"),
                      (["--input-noise", "trot=nan"], "input noise must be >= 0"),
                      (["--lr-schedule", "step"], "unknown learning-rate schedule 'step'"),
+                     (["--vector-floor", "bound=2"], "vector floor must be in \\[0, 1\\]"),
                      (["--input-noise", "trot=0.1", "trot=0.2"], "trot's value given twice"),
                      (["--epochs", "60", "70"], "every gait's value given twice")):
         with pytest.raises(ValueError, match=msg):
@@ -147,6 +154,11 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
         reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
                         str(tmp_path / "r"), "--input-noise", "1.0", "trot=0.1",
                         "--lr-schedule", "jump=cosine", "--stages", "evaluate"])
+    with pytest.raises(SystemExit, match="jump holds networks trained with --vector-floor "
+                                         "0.0, not 0.25"):  # a marker from before it: 0
+        reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
+                        str(tmp_path / "r"), "--input-noise", "1.0", "--vector-floor", "0.25",
+                        "--stages", "evaluate"])
     with pytest.raises(SystemExit, match="jump holds networks trained without --precise-bn"):
         reproduce.main(["--quick", "--gaits", "jump", "--work", str(tmp_path), "--results",
                         str(tmp_path / "r"), "--input-noise", "1.0", "--precise-bn",
