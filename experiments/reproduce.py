@@ -5,9 +5,9 @@
     python -m experiments.reproduce --gaits trot --stages collect train
     python -m experiments.reproduce --epochs 60 jump=200 --input-noise 1.0 trot=0.1
 
---epochs, --input-noise, --vector-floor and --lr-schedule take one value for every gait and GAIT=VALUE
-items for one gait each (the recipes that reached the 95% on a 2-core CPU differ: trot
-wants input noise 0.1, jump 1.0 and more epochs).
+--epochs, --input-noise, --vector-floor and --lr-schedule take one value for every gait
+and GAIT=VALUE items for one gait each (the recipes that reached the 95% on a 2-core CPU
+differ: trot wants input noise 0.1, jump 1.0 and more epochs).
 
 Stages, per gait, in order (each resumable; a finished stage is kept and skipped):
   collect   expert data from perturbed starts (learning.collect) -> WORK/GAIT/data
