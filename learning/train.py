@@ -104,10 +104,11 @@ class TrainConfig:
     phase_encoding: str = "linear"
     # policy only, beyond the paper: inside each 3-vector of the state input (base linear
     # velocity, base angular velocity: VECTOR_GROUPS) no component's input std below this
-    # fraction of the vector's largest (Normalizer.floor_within). A gait in the sagittal
-    # plane (bound, jump) has a sideways velocity of std 2 mm/s beside 9 cm/s forward:
-    # without a floor a 5 cm/s drift reaches the policy as 24 std, where no training
-    # sample is (experiments.state_drift); input_noise, in these stds, widens with it.
+    # fraction of the vector's largest (Normalizer.floor_within). Bound's sideways
+    # velocity has std 2 mm/s beside 9 cm/s forward: without a floor a 5 cm/s drift
+    # reaches the policy as 24 std, where no training sample is (experiments.state_drift);
+    # input_noise, in these stds, widens with it. On jump in place the vertical velocity
+    # sets the floor and the horizontal feedback it needs is scaled down (README).
     # 0: none (the paper).
     vector_floor: float = 0.0
 

@@ -104,14 +104,18 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     ])
 
 
+def base_velocity_from_qv(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+    """(6,) base linear and angular velocity in the base frame from qpos (19,), qvel (18,)."""
+    return jnp.concatenate([quat_to_mat(qpos[3:7]).T @ qvel[0:3], qvel[3:6]])
+
+
 def state_from_qv(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """(35,) the components of SoloEnv.state_vector that qpos (19,) and qvel (18,) give
     alone, all but the feet: [0] height, [1:5] orientation without yaw, [5:11] base
     linear (base frame) and angular velocity, [11:23] joint positions, [23:35] joint
     velocities."""
-    rot = quat_to_mat(qpos[3:7])
-    return jnp.concatenate([qpos[2:3], quat_without_yaw(qpos[3:7]), rot.T @ qvel[0:3],
-                            qvel[3:6], qpos[7:], qvel[6:]])
+    return jnp.concatenate([qpos[2:3], quat_without_yaw(qpos[3:7]),
+                            base_velocity_from_qv(qpos, qvel), qpos[7:], qvel[6:]])
 
 
 class SoloEnv:
@@ -203,9 +207,7 @@ class SoloEnv:
 
     def base_velocity_local(self, state: EnvState) -> jax.Array:
         """(6,) base linear and angular velocity in the base frame."""
-        d = state.data
-        rot = quat_to_mat(d.qpos[3:7])
-        return jnp.concatenate([rot.T @ d.qvel[0:3], d.qvel[3:6]])
+        return base_velocity_from_qv(state.data.qpos, state.data.qvel)
 
     def state_vector(self, state: EnvState) -> jax.Array:
         """(43,) state of the paper's section 3.3 (the phase comes from the caller).
