@@ -38,6 +38,7 @@ from centroidal.ocp import (
     state_weights,
 )
 from mjx_solo import pytree
+from mjx_solo.precision import full_precision
 
 _E_C = jnp.array([1.0, 1, 1, 0, 0, 0, 0, 0, 0])  # selects the CoM position
 
@@ -243,6 +244,7 @@ def state_at(solution: Solution, t):
     return _interp_knots(t, solution.t, solution.x)
 
 
+@full_precision
 def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     """The previous solution shifted to the new problem's knot times (states and box
     duals interpolated, forces and dynamics duals held per interval, the last value
@@ -275,6 +277,7 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     return _fresh(problem, x, f, P * previous.rho_factor, U * previous.rho_factor)
 
 
+@full_precision
 def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
           init: Solution | None = None) -> Solution:
     """ADMM solution of one problem (vmap for a batch). init: a warm start

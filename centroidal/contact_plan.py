@@ -27,6 +27,7 @@ import numpy as np
 from centroidal.gaits import KNOT_DT, Gait
 from mjx_solo import constants as C
 from mjx_solo import pytree
+from mjx_solo.precision import full_precision
 
 HIP_XY = np.array([[0.1946, 0.1015], [0.1946, -0.1015], [-0.1946, 0.1015],
                    [-0.1946, -0.1015]])  # HAA joint (0.0875) + HFE offset (0.014), base frame
@@ -79,6 +80,7 @@ def raibert_foothold(gait: Gait, t_td, t0, base_xy, yaw, command, v_meas_xy):
     return xy + _rot(yw, hip) + shift
 
 
+@full_precision
 def contact_plan(gait: Gait, t0, base_xy, yaw, v_meas_xy, feet_now, command) -> ContactPlan:
     """Plan from time t0 with the measured base xy (2,), yaw (), horizontal base
     velocity (2,) in the world frame, foot positions feet_now (4, 3) and the command

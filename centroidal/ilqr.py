@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from mjx_solo import pytree
+from mjx_solo.precision import full_precision
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,7 @@ def _forward(prob, params, x, u, k, K, alpha):
     return xn, us, total_cost(prob, params, xn, us)
 
 
+@full_precision
 def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolution:
     """iLQR from controls u_init (T, nu) (a warm start: the previous solution shifted)."""
     x = rollout(prob, params, x0, u_init)

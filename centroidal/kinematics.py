@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 from mjx_solo import model as M
+from mjx_solo.precision import full_precision
 
 
 def quat_mul(a, b):
@@ -167,6 +168,7 @@ class TreeFK:
         for lv in self.levels:  # where each parent sits in the order
             lv["parent_slot"] = self.inverse_order[lv["parent"]]
 
+    @full_precision
     def __call__(self, q):
         """Body frames xpos (nbody, 3), xmat (nbody, 3, 3), and inertial frames xipos
         (nbody, 3), ximat (nbody, 3, 3), as mj_kinematics writes them."""
@@ -219,10 +221,12 @@ class Kinematics:
         xpos, _, xipos, ximat = self.fk(q)
         return xpos, xipos, ximat
 
+    @full_precision
     def feet_pos(self, q):
         """(4, 3) foot frame origins (world)."""
         return self._poses(q)[0][self.feet]
 
+    @full_precision
     def com(self, q):
         """(3,) centre of mass."""
         _, xipos, _ = self._poses(q)
@@ -234,14 +238,17 @@ class Kinematics:
         return jax.jvp(lambda e: fn(integrate(q, v, e)), (jnp.zeros((), q.dtype),),
                        (jnp.ones((), q.dtype),))
 
+    @full_precision
     def feet_vel(self, q, v):
         """(4, 3) foot velocities (world)."""
         return self._along(self.feet_pos, q, v)[1]
 
+    @full_precision
     def feet_jacobian(self, q):
         """(4, 3, 18) d feet_pos / d tangent: feet_vel = J @ v."""
         return jax.jacfwd(lambda d: self.feet_pos(integrate(q, d)))(jnp.zeros(18, q.dtype))
 
+    @full_precision
     def feet_jdot_v(self, q, v):
         """(4, 3) J_dot(q, v) v: foot acceleration at zero generalised acceleration."""
         def vel(e):
@@ -249,6 +256,7 @@ class Kinematics:
 
         return jax.jvp(vel, (jnp.zeros((), q.dtype),), (jnp.ones((), q.dtype),))[1]
 
+    @full_precision
     def dynamics(self, q, v):
         """Rigid-body dynamics at (q, v) for a model without contacts, from TreeFK:
         M (18, 18) with the rotor armature (mj_fullM), bias (18,) = C(q, v) v + g(q) +
@@ -286,6 +294,7 @@ class Kinematics:
                 + jnp.asarray(self.damping, dt) * v)
         return mass, bias, jf, jdv
 
+    @full_precision
     def centroidal(self, q, v):
         """CoM c (3,), CoM velocity (3,), angular momentum about the CoM / mass (3,)."""
         (xipos, ximat), (vel, dmat) = self._along(lambda x: self._poses(x)[1:], q, v)
@@ -301,6 +310,7 @@ class Kinematics:
         k = (i_w + m[:, None] * jnp.cross(p - c, dp - vc)).sum(0)
         return c, vc, k / m.sum()
 
+    @full_precision
     def centroidal_state(self, q, v):
         """(9,) [c, c_dot, h] as the centroidal problem takes it."""
         return jnp.concatenate(self.centroidal(q, v))

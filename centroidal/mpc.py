@@ -31,6 +31,7 @@ from centroidal.contact_plan import contact_plan
 from centroidal.gaits import KNOT_DT, get_gait
 from mjx_solo import pytree
 from mjx_solo.env import EnvState, SoloEnv, quat_yaw
+from mjx_solo.precision import full_precision
 from mjx_solo.validate import check_array
 
 # push_off: "pd" is eq. 3 as written; "feedforward" drops the joint PD of each leg in
@@ -174,6 +175,7 @@ class Expert:
                         admm_converged=sol.converged, ilqr_iters=ks.iters,
                         ilqr_converged=ks.converged, cold=jnp.array(False))
 
+    @full_precision
     def init(self, state: EnvState, command) -> MPCState:
         """Cold solve at the state's time and measured (ground-truth) state."""
         command = check_array("command", command, (3,))
@@ -191,6 +193,7 @@ class Expert:
         # batched like the state, so the rollout's loops batch in one pass under vmap
         return pytree.batched_like(zeros.replace(cold=jnp.array(True)), state.data.qpos)
 
+    @full_precision
     def replan(self, mpc: MPCState, state: EnvState, command) -> tuple[MPCState, wbc.Plan]:
         """Warm-started replan at the state's time (cold if mpc.cold); returns the new
         MPC state (whose plan is the new one) and the plan that ran before it (for the
@@ -203,6 +206,7 @@ class Expert:
         return new, old
 
     # ----------------------------------------------------------------- control
+    @full_precision
     def action(self, plan: wbc.Plan, state: EnvState):
         """Eq. 3 from the plan at the state's time: (tau (12,) clipped, tau_ff (12,),
         q_d (12,), v_d (12,)), i.e. the torque and the structured action."""
@@ -220,6 +224,7 @@ class Expert:
         """(12,) eq. 3 from the plan at the state's time."""
         return self.action(plan, state)[0]
 
+    @full_precision
     def rollout(self, state: EnvState, mpc: MPCState, command, n_replans: int,
                 log_every: int = 1, record=None, driver=None):
         """n_replans periods of 0.05 s (replan, then 50 steps of 1 ms) for one robot.

@@ -46,6 +46,7 @@ from centroidal.gaits import Gait, get_gait
 from mjx_solo import model as M
 from mjx_solo import pytree
 from mjx_solo.env import quat_to_mat
+from mjx_solo.precision import full_precision
 from mjx_solo.validate import check_array
 
 Vec3 = tuple[float, float, float]
@@ -184,6 +185,7 @@ def _rz(yaw):
                       jnp.stack([z, z, o], -1)], -2)
 
 
+@full_precision
 def build_problem(gait: Gait, cfg: CentroidalConfig, plan: ContactPlan, x0, base_quat,
                   command, inertia: RobotInertia | None = None) -> CentroidalProblem:
     """Problem for one robot: plan (from contact_plan), x0 (9,) = measured CoM,

@@ -21,6 +21,7 @@ import mujoco
 
 from centroidal import kinematics as K
 from mjx_solo import pytree
+from mjx_solo.precision import full_precision
 
 
 @pytree.dataclass
@@ -73,11 +74,13 @@ class WholeBodyController:
             raise ValueError(f"acceleration must be 'plan' or 'consistent', got {acceleration!r}")
         self.acceleration = acceleration
 
+    @full_precision
     def inverse_dynamics(self, q, v, a):
         """(18,) generalised forces M(q) a + bias(q, v) - passive(v) (no contacts)."""
         mass, bias, _, _ = self.kin.dynamics(q, v)
         return mass @ a + bias
 
+    @full_precision
     def feedforward(self, q, v, a, f, contact=None):
         """(12,) joint torques realising (q, v, a) with the contact forces f (4, 3).
 
@@ -103,6 +106,7 @@ class WholeBodyController:
         a_c = jnp.linalg.solve(rows, rhs)
         return (m @ a_c + bias - jtf)[6:]
 
+    @full_precision
     def torque_parts(self, q_des, v_des, a_des, f, q, v, contact=None, pd_off=None):
         """Eq. 3 at the measured q (19,), v (18,): (tau (12,) clipped to the torque
         limit, and its structured parts tau_ff (12,), q_d (12,), v_d (12,) joints).
@@ -118,6 +122,7 @@ class WholeBodyController:
         tau = jnp.clip(tau, -self.torque_limit, self.torque_limit)
         return tau, tau_ff, q_des[7:], v_des[6:]
 
+    @full_precision
     def torque(self, q_des, v_des, a_des, f, q, v, contact=None):
         """(12,) eq. 3 at the measured q (19,), v (18,), clipped to the torque limit."""
         return self.torque_parts(q_des, v_des, a_des, f, q, v, contact)[0]

@@ -25,6 +25,7 @@ import numpy as np
 
 from centroidal import kinematics as K
 from mjx_solo import constants as C
+from mjx_solo.precision import full_precision
 from mjx_solo.validate import check_array
 
 
@@ -65,6 +66,7 @@ def public_scales(gait: str) -> PerturbScales:
     return PUBLIC_SCALES.get(gait, PUBLIC_SCALES["trot"])
 
 
+@full_precision
 def constraint_matrix(kin: K.Kinematics, q, v, contact):
     """(24, 36) A_c of eq. 7 for contact (4,) in {0, 1} (rows of swing feet zero)."""
     def jv(d):  # (12,) stance foot velocities J(q (+) d) v
@@ -79,6 +81,7 @@ def constraint_matrix(kin: K.Kinematics, q, v, contact):
     return jnp.concatenate([mask * top, mask * bottom], 0)
 
 
+@full_precision
 def project(A, d, passes: int = 2):
     """(36,) (I - A^+ A) d; a second pass removes the float32 round-off of the first."""
     pinv = jnp.linalg.pinv(A, rtol=1e-5)
@@ -87,6 +90,7 @@ def project(A, d, passes: int = 2):
     return d
 
 
+@full_precision
 def perturb(kin: K.Kinematics, key, q, v, contact, scales: PerturbScales):
     """Contact-consistent perturbed state of one robot.
 

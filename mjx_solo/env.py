@@ -22,6 +22,7 @@ from mjx_solo import constants as C
 from mjx_solo import model as M
 from mjx_solo import pytree
 from mjx_solo import sensors as S
+from mjx_solo.precision import full_precision
 from mjx_solo.validate import check_array
 
 # reset's forward pass, compiled once per shapes: called eagerly (a reset outside jit)
@@ -104,11 +105,13 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     ])
 
 
+@full_precision
 def base_velocity_from_qv(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """(6,) base linear and angular velocity in the base frame from qpos (19,), qvel (18,)."""
     return jnp.concatenate([quat_to_mat(qpos[3:7]).T @ qvel[0:3], qvel[3:6]])
 
 
+@full_precision
 def state_from_qv(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """(35,) the components of SoloEnv.state_vector that qpos (19,) and qvel (18,) give
     alone, all but the feet: [0] height, [1:5] orientation without yaw, [5:11] base
@@ -140,6 +143,7 @@ class SoloEnv:
         self._data0 = mjx.make_data(self.mj_model)
 
     # ------------------------------------------------------------------ reset
+    @full_precision
     def reset(self, rng: jax.Array, q: jax.Array | None = None,
               v: jax.Array | None = None, push: Push | None = None,
               tau: jax.Array | None = None) -> EnvState:
@@ -168,6 +172,7 @@ class SoloEnv:
                         t=jnp.zeros(()))
 
     # ------------------------------------------------------------------- step
+    @full_precision
     def step(self, state: EnvState, tau: jax.Array) -> EnvState:
         """One 1 ms physics step with joint torques tau (12,), clipped to the limit."""
         tau = check_array("tau", tau, (C.NU,))
@@ -195,6 +200,7 @@ class SoloEnv:
         acc = d.sensordata[self.ids.acc_adr:self.ids.acc_adr + 3]
         return jnp.concatenate([acc, d.qvel[3:6], d.qpos[7:], d.qvel[6:]])
 
+    @full_precision
     def measure(self, state: EnvState) -> tuple[jax.Array, EnvState]:
         """Noisy (30,) measurement and the state with its noise key advanced."""
         noisy, sensors = S.corrupt(self.config.noise, state.sensors,
@@ -205,10 +211,12 @@ class SoloEnv:
         """(4, 3) world positions of the foot frames (sphere centres)."""
         return state.data.xpos[self._foot_bodies]
 
+    @full_precision
     def base_velocity_local(self, state: EnvState) -> jax.Array:
         """(6,) base linear and angular velocity in the base frame."""
         return base_velocity_from_qv(state.data.qpos, state.data.qvel)
 
+    @full_precision
     def state_vector(self, state: EnvState) -> jax.Array:
         """(43,) state of the paper's section 3.3 (the phase comes from the caller).
 
@@ -245,10 +253,12 @@ class SoloEnv:
         """() bool: a non-foot primitive (base box, upper-leg capsule) touches the floor."""
         return self._contact_active(state, self._body_geoms).any()
 
+    @full_precision
     def upright(self, state: EnvState) -> jax.Array:
         """() cosine of the angle between the base z axis and world z."""
         return quat_to_mat(state.data.qpos[3:7])[2, 2]
 
+    @full_precision
     def failure(self, state: EnvState) -> jax.Array:
         """() bool: fallen (height, tilt, body contact) or non-finite state."""
         f = self.config.failure

@@ -1,0 +1,41 @@
+"""Full float32 matrix products for the physics and the expert's optimal control.
+
+On NVIDIA GPUs since Ampere (A100, H100, H200), XLA computes a float32 dot product
+of DEFAULT precision on the tensor cores in TensorFloat32: the operands are rounded
+to a 10-bit mantissa (relative error about 5e-4). That is fine for a neural network
+and wrong for a Riccati sweep, a Gauss-Jordan inverse, a null-space projection or a
+contact solver: the centroidal ADMM stops at a dynamics residual of 1e-3, the
+perturbation sampler promises A_c [dq; dv] = 0 to 1e-6. A CPU computes in full
+float32 whatever the setting, and before this module the same code gave other answers
+on a GPU: the jump replans of bench_centroidal (warm, batch 4096, the same problems)
+converged within 100 ADMM iterations in 100% of cases on 2 CPU cores (24.5 iterations
+on average, at most 59) and in 86% on an H100 (52.7 on average), the cap then setting
+the batch's time; TF32 rounding would explain it (a GPU run with this module decides).
+
+`full_precision` runs a function with jax's default matmul precision set to
+"highest" while it is traced: every dot product it builds, in our code and inside
+MJX, then asks for true float32 (precision is fixed in the traced program, so it
+holds under an outer jit, vmap, scan and differentiation). The physics (SoloEnv),
+the expert (centroidal ADMM, iLQR, whole-body control, kinematics) and the
+perturbation sampler are wrapped; the policy and estimator networks are not (their
+training and inference keep the device's default).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+
+PRECISION = "highest"
+
+
+def full_precision(fn):
+    """fn, traced and run with jax.default_matmul_precision(PRECISION)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision(PRECISION):
+            return fn(*args, **kwargs)
+
+    return wrapped
