@@ -55,7 +55,8 @@ STEPS: dict[str, Step] = {
                                                    "--vmapped", "1", "5", "--epochs", "2"],
                        120, cpu=CPU_TRAIN),
     "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
-    "centroidal": Step("experiments.bench_centroidal", [], 150),
+    "centroidal": Step("experiments.bench_centroidal", [], 220,
+                       gpu=("--precisions", "highest", "default")),
     "sim": Step("experiments.bench_sim", [], 150),
 }
 

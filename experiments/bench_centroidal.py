@@ -8,8 +8,11 @@ then a batch of replans is solved in one call, each robot with its own measured
 state (the steady state plus Gaussian noise: 5 mm CoM, 0.05 m/s velocity, 0.005
 m^2/s angular momentum / mass), warm-started from the steady previous solution
 (--cold: from the reference). Single-solve latency is the median over repeated
-batch-1 calls. Writes experiments/results/bench_centroidal.json with rows
-{device, gait, batch, warm, solves_per_s, latency_ms, iters_mean, iters_max,
+batch-1 calls. --precisions highest default also times the batches >= 4096 with the
+device's default matmul precision (TF32 on an Ampere or newer GPU; see
+mjx_solo/precision.py), in the same run. Writes
+experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
+matmul_precision, solves_per_s, latency_ms, iters_mean, iters_max, converged,
 compile_s} and a plot beside it.
 """
 
@@ -28,6 +31,10 @@ def parse() -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="*", default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--cold", action="store_true", help="also time cold starts")
+    p.add_argument("--precisions", nargs="+", default=None, metavar="P",
+                   help="matmul precisions (highest, high, default); the first at every "
+                        "batch, the others at the batches >= 4096 (default: the configured "
+                        "one, mjx_solo.precision.PRECISION)")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
@@ -45,6 +52,7 @@ def main() -> None:
     from centroidal.gaits import get_gait
     from experiments.results_io import device_name, write_results
     from mjx_solo import parallel
+    from mjx_solo import precision as mp
 
     gpu = jax.default_backend() != "cpu"
     batches = args.batches or ([1, 64, 1024, 4096, 8192, 16384] if gpu else [1, 16, 64, 256])
@@ -52,19 +60,23 @@ def main() -> None:
     command = {"trot": 0.5, "bound": 0.3, "jump": 0.3}
     print(f"device: {dev} x{n_dev}, jax {jax.__version__}")
     print(f"{'gait':>6} {'start':>5} {'batch':>6} {'solves/s':>10} {'latency ms':>10} "
-          f"{'iters':>6} {'max':>4} {'compile s':>9}")
-    rows = []
-    for name in args.gaits:
+          f"{'iters':>6} {'max':>4} {'compile s':>9}  matmul")
+    precisions = args.precisions or [mp.PRECISION]
+    for prec in precisions:
+        mp._checked(prec)
+
+    def bench_gait(name, prec, bs):
         gait, cfg = get_gait(name), ocp.default_config(name)
         step = jax.jit(lambda p, prev: admm.replan(p, cfg, prev))
         probs, sols = scenarios.follow_plans(gait, cfg, [command.get(name, 0.3), 0.0, 0.0],
                                              13, step)
         p_ss, prev_ss = probs[-1], sols[-2]
+        rows = []
         for warm in [True] + ([False] if args.cold else []):
             def one(p, prev):
                 return admm.solve(p, cfg, admm.warm_start(p, prev) if warm else None)
 
-            for b in batches:
+            for b in bs:
                 n_use = n_dev if b % n_dev == 0 else 1
                 mesh = parallel.batch_mesh(jax.local_devices()[:n_use])
                 noise = np.random.default_rng(b).normal(size=(b, 9)) * np.repeat(
@@ -84,15 +96,24 @@ def main() -> None:
                     times.append(time.perf_counter() - t0)
                 t = float(np.median(times))
                 it = np.asarray(out.iters)
-                row = {"device": dev, "gait": name, "batch": b, "warm": warm,
-                       "solves_per_s": round(b / t, 1), "latency_ms": round(1e3 * t, 3),
-                       "iters_mean": round(float(it.mean()), 2), "iters_max": int(it.max()),
-                       "converged": round(float(np.asarray(out.converged).mean()), 4),
-                       "compile_s": round(compile_s, 2), "n_devices": n_use}
-                rows.append(row)
+                rows.append({"device": dev, "gait": name, "batch": b, "warm": warm,
+                             "matmul_precision": prec, "solves_per_s": round(b / t, 1),
+                             "latency_ms": round(1e3 * t, 3),
+                             "iters_mean": round(float(it.mean()), 2),
+                             "iters_max": int(it.max()),
+                             "converged": round(float(np.asarray(out.converged).mean()), 4),
+                             "compile_s": round(compile_s, 2), "n_devices": n_use})
                 print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
-                      f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}",
-                      flush=True)
+                      f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
+                      f"{prec}", flush=True)
+        return rows
+
+    rows = []
+    for i, prec in enumerate(precisions):
+        bs = batches if i == 0 else [b for b in batches if b >= 4096]
+        with mp.use(prec):
+            for name in args.gaits:
+                rows += bench_gait(name, prec, bs)
     if not args.no_write:
         path = write_results("bench_centroidal", rows)
         print("wrote", path)
@@ -112,11 +133,13 @@ def plot(path) -> None:
 
     rows = json.loads(path.read_text())["rows"]
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key in sorted({(r["device"], r["gait"], r["warm"]) for r in rows}):
-        rs = sorted((r for r in rows if (r["device"], r["gait"], r["warm"]) == key),
-                    key=lambda r: r["batch"])
+    def key(r):  # rows from before mjx_solo.precision ran at the device's default
+        return r["device"], r["gait"], r["warm"], r.get("matmul_precision", "default")
+
+    for k in sorted({key(r) for r in rows}):
+        rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])
         ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], "o-",
-                label=f"{key[1]} ({'warm' if key[2] else 'cold'}), {key[0]}")
+                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}), {k[0]}")
     ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
            title="Centroidal ADMM throughput")
     ax.grid(True, which="both", alpha=0.3)

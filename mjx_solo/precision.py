@@ -18,16 +18,45 @@ MJX, then asks for true float32 (precision is fixed in the traced program, so it
 holds under an outer jit, vmap, scan and differentiation). The physics (SoloEnv),
 the expert (centroidal ADMM, iLQR, whole-body control, kinematics) and the
 perturbation sampler are wrapped; the policy and estimator networks are not (their
-training and inference keep the device's default).
+training and inference keep the device's default). The environment variable
+SENSORLOCO_MATMUL_PRECISION (highest, high or default) changes the setting for a run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 
 import jax
 
-PRECISION = "highest"
+CHOICES = ("highest", "high", "default")  # float32; bf16_3x / TF32; the device's default
+_ENV = "SENSORLOCO_MATMUL_PRECISION"
+
+
+def _checked(value: str) -> str:
+    if value not in CHOICES:
+        raise ValueError(f"matmul precision must be one of {CHOICES}, got {value!r} "
+                         f"(from {_ENV} or precision.use)")
+    return value
+
+
+PRECISION = _checked(os.environ.get(_ENV, "highest"))
+
+
+@contextlib.contextmanager
+def use(value: str):
+    """Within the block every dot product traced (wrapped functions and any other)
+    asks for `value`: for a benchmark comparing precisions in one run. It sets jax's
+    own default too, which is part of jit's cache key, so a function compiled at one
+    precision is not reused at another."""
+    global PRECISION
+    old, PRECISION = PRECISION, _checked(value)
+    try:
+        with jax.default_matmul_precision(value):
+            yield
+    finally:
+        PRECISION = old
 
 
 def full_precision(fn):
