@@ -153,6 +153,44 @@ def test_batched_equals_looped_and_no_recompile():
     assert vsolve._cache_size() == 1
 
 
+def test_straggler_compaction_gives_the_plain_vmap_solutions():
+    """A batch of 128 perturbed trot replans: lockstep for 6 iterations, then chunks of
+    13 (several rounds), against plain vmap (the whole batch to its slowest), one by one,
+    and sharded over the two CPU devices (64 each, compacted per device)."""
+    from mjx_solo import parallel
+
+    gait, cfg = get_gait("trot"), ocp.default_config("trot")
+    probs, sols = scenarios.follow_plans(gait, cfg, [0.5, 0.0, 0.0], 8, _solver(cfg))
+    n = 2 * admm.COMPACT_MIN_BATCH
+    noise = np.random.default_rng(1).normal(size=(n, 9)) * np.repeat([0.005, 0.05, 0.005], 3)
+    batch = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), probs[-1])
+    batch = batch.replace(x0=batch.x0 + jnp.asarray(noise, jnp.float32))
+    prev = sols[-2]
+
+    def solver(c):
+        return jax.vmap(lambda p: admm.solve(p, c, admm.warm_start(p, prev)))
+
+    compact = replace(cfg, lockstep_iters=6, straggler_chunk=0.1)
+    plain = jax.jit(solver(replace(cfg, lockstep_iters=0)))(batch)
+    out = jax.jit(solver(compact))(batch)
+    it = np.asarray(out.iters)
+    assert (it > 6).sum() > 2 * 13, "too few stragglers to need several chunks"
+    np.testing.assert_array_equal(it, plain.iters)
+    assert np.asarray(out.converged).all()
+    for field in ("x", "f", "P", "rho_factor", "cost"):
+        np.testing.assert_allclose(getattr(out, field), getattr(plain, field), rtol=1e-5,
+                                   atol=1e-5, err_msg=field)
+    one = jax.jit(lambda p: admm.solve(p, compact, admm.warm_start(p, prev)))
+    for i in (0, int(np.argmax(it))):
+        s = one(jax.tree.map(lambda a: a[i], batch))
+        assert int(s.iters) == it[i]
+        np.testing.assert_allclose(s.f, out.f[i], atol=1e-4)
+    mesh = parallel.batch_mesh()
+    sharded = parallel.sharded(solver(compact), mesh)(parallel.shard_batch(batch, mesh))
+    np.testing.assert_array_equal(sharded.iters, it)
+    np.testing.assert_allclose(sharded.f, out.f, atol=1e-4)
+
+
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="unknown gait"):
         ocp.default_config("hop")
@@ -162,6 +200,8 @@ def test_bad_inputs_raise_clear_errors():
         ocp.default_config("trot", mu=-0.5)
     with pytest.raises(ValueError, match="friction"):
         ocp.default_config("trot", mu=float("nan"))
+    with pytest.raises(ValueError, match="straggler_chunk"):
+        ocp.default_config("trot", straggler_chunk=0.0)
     gait, cfg = get_gait("trot"), ocp.default_config("trot")
     bad = scenarios.standing_state().at[4].set(jnp.nan)
     with pytest.raises(ValueError, match="non-finite"):
