@@ -56,7 +56,7 @@ STEPS: dict[str, Step] = {
                        120, cpu=CPU_TRAIN),
     "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
     "centroidal": Step("experiments.bench_centroidal", [], 220,
-                       gpu=("--precisions", "highest", "default")),
+                       gpu=("--precisions", "highest", "default", "--plain-vmap")),
     "sim": Step("experiments.bench_sim", [], 150),
 }
 

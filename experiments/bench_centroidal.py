@@ -10,9 +10,10 @@ m^2/s angular momentum / mass), warm-started from the steady previous solution
 (--cold: from the reference). Single-solve latency is the median over repeated
 batch-1 calls. --precisions highest default also times the batches >= 4096 with the
 device's default matmul precision (TF32 on an Ampere or newer GPU; see
-mjx_solo/precision.py), in the same run. Writes
+mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest problem
+(see admm.solve), both in the same run. Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
-matmul_precision, solves_per_s, latency_ms, iters_mean, iters_max, converged,
+matmul_precision, lockstep_iters, solves_per_s, latency_ms, iters_mean, iters_max, converged,
 compile_s} and a plot beside it.
 """
 
@@ -35,6 +36,9 @@ def parse() -> argparse.Namespace:
                    help="matmul precisions (highest, high, default); the first at every "
                         "batch, the others at the batches >= 4096 (default: the configured "
                         "one, mjx_solo.precision.PRECISION)")
+    p.add_argument("--plain-vmap", action="store_true",
+                   help="also time the batches >= 4096 with plain vmap (lockstep_iters 0: "
+                        "the batch runs to its slowest problem), at the first precision")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
@@ -65,10 +69,11 @@ def main() -> None:
     for prec in precisions:
         mp._checked(prec)
 
-    def bench_gait(name, prec, bs):
-        gait, cfg = get_gait(name), ocp.default_config(name)
-        step = jax.jit(lambda p, prev: admm.replan(p, cfg, prev))
-        probs, sols = scenarios.follow_plans(gait, cfg, [command.get(name, 0.3), 0.0, 0.0],
+    def bench_gait(name, prec, bs, **over):
+        gait, cfg0 = get_gait(name), ocp.default_config(name)
+        cfg = ocp.default_config(name, **over)
+        step = jax.jit(lambda p, prev: admm.replan(p, cfg0, prev))
+        probs, sols = scenarios.follow_plans(gait, cfg0, [command.get(name, 0.3), 0.0, 0.0],
                                              13, step)
         p_ss, prev_ss = probs[-1], sols[-2]
         rows = []
@@ -97,7 +102,8 @@ def main() -> None:
                 t = float(np.median(times))
                 it = np.asarray(out.iters)
                 rows.append({"device": dev, "gait": name, "batch": b, "warm": warm,
-                             "matmul_precision": prec, "solves_per_s": round(b / t, 1),
+                             "matmul_precision": prec, "lockstep_iters": cfg.lockstep_iters,
+                             "solves_per_s": round(b / t, 1),
                              "latency_ms": round(1e3 * t, 3),
                              "iters_mean": round(float(it.mean()), 2),
                              "iters_max": int(it.max()),
@@ -105,7 +111,7 @@ def main() -> None:
                              "compile_s": round(compile_s, 2), "n_devices": n_use})
                 print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
-                      f"{prec}", flush=True)
+                      f"{prec}{'' if cfg.lockstep_iters else ' plain vmap'}", flush=True)
         return rows
 
     rows = []
@@ -114,6 +120,9 @@ def main() -> None:
         with mp.use(prec):
             for name in args.gaits:
                 rows += bench_gait(name, prec, bs)
+                if i == 0 and args.plain_vmap:
+                    rows += bench_gait(name, prec, [b for b in batches if b >= 4096],
+                                       lockstep_iters=0)
     if not args.no_write:
         path = write_results("bench_centroidal", rows)
         print("wrote", path)
@@ -134,12 +143,14 @@ def plot(path) -> None:
     rows = json.loads(path.read_text())["rows"]
     fig, ax = plt.subplots(figsize=(6, 4))
     def key(r):  # rows from before mjx_solo.precision ran at the device's default
-        return r["device"], r["gait"], r["warm"], r.get("matmul_precision", "default")
+        return (r["device"], r["gait"], r["warm"], r.get("matmul_precision", "default"),
+                r.get("lockstep_iters", 0))
 
     for k in sorted({key(r) for r in rows}):
         rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])
         ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], "o-",
-                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}), {k[0]}")
+                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}"
+                      f"{', plain vmap' if not k[4] else ''}), {k[0]}")
     ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
            title="Centroidal ADMM throughput")
     ax.grid(True, which="both", alpha=0.3)
