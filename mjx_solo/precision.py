@@ -6,11 +6,11 @@ to a 10-bit mantissa (relative error about 5e-4). That is fine for a neural netw
 and wrong for a Riccati sweep, a Gauss-Jordan inverse, a null-space projection or a
 contact solver: the centroidal ADMM stops at a dynamics residual of 1e-3, the
 perturbation sampler promises A_c [dq; dv] = 0 to 1e-6. A CPU computes in full
-float32 whatever the setting, and before this module the same code gave other answers
-on a GPU: the jump replans of bench_centroidal (warm, batch 4096, the same problems)
-converged within 100 ADMM iterations in 100% of cases on 2 CPU cores (24.5 iterations
-on average, at most 59) and in 86% on an H100 (52.7 on average), the cap then setting
-the batch's time; TF32 rounding would explain it (a GPU run with this module decides).
+float32 whatever the setting, so without this module the numbers measured on the CPU
+would not be those a GPU computes. How much TF32 changes the GPU's iterations and
+speed is measured by `python -m experiments.bench_centroidal --precisions highest
+default` (not yet run on a GPU at this writing: the GPU rows of bench_centroidal.json
+are from older code, so their iteration counts do not compare with the CPU's).
 
 `full_precision` runs a function with jax's default matmul precision set to
 "highest" while it is traced: every dot product it builds, in our code and inside
