@@ -29,9 +29,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from centroidal import dynamics
+from centroidal import batching, dynamics
 from centroidal.ocp import (
     CentroidalConfig,
     CentroidalProblem,
@@ -280,76 +279,31 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     return _fresh(problem, x, f, P * previous.rho_factor, U * previous.rho_factor)
 
 
-def _run(problem, cfg, lo, hi, s: Solution, cap: int) -> Solution:
-    """Iterate one problem until it converges or has used cap iterations."""
-    def cond(s):
-        return (s.iters < cap) & ~s.converged
-
-    return jax.lax.while_loop(cond, lambda s: _admm_iteration(problem, cfg, lo, hi, s), s)
+def _step(cfg):
+    return lambda o, s: _admm_iteration(o[0], cfg, o[1], o[2], s)
 
 
 def _one(problem, cfg, s: Solution) -> Solution:
     s = pytree.batched_like(s, problem.x0)  # one batching pass of the loop under vmap
     lo, hi = box_bounds(problem, cfg)
-    s = _run(problem, cfg, lo, hi, s, cfg.max_iters)
+    s = batching.iterate(_step(cfg), (problem, lo, hi), s, cfg.max_iters)
     return s.replace(cost=objective(problem, cfg, s.x, s.f))
 
 
-@full_precision
 def _batch(problem, cfg, s: Solution) -> Solution:
-    """solve() of a batch (leading axis of every leaf), with the same iterations per
-    problem as under plain vmap, which runs the whole batch in lockstep until its slowest
-    problem stops. Here the batch runs cfg.lockstep_iters together; then, while any
-    problem is still going, the first `chunk` of them are gathered and iterated to the
-    end by themselves, and written back (jump replans at batch 4096 on 2 CPU cores: 24.5
+    """_one of a batch (leading axis of every leaf) without waiting for its slowest
+    problem (batching.compacted; jump replans at batch 4096 on 2 CPU cores: 24.5
     iterations on average, 59 at most)."""
-    n = problem.x0.shape[0]
     lo, hi = jax.vmap(lambda p: box_bounds(p, cfg))(problem)
-    run = jax.vmap(lambda p, lo, hi, s, cap: _run(p, cfg, lo, hi, s, cap),
-                   in_axes=(0, 0, 0, 0, None))
-    s = run(problem, lo, hi, s, min(cfg.lockstep_iters, cfg.max_iters))
-    chunk = max(1, min(n, int(np.ceil(cfg.straggler_chunk * n))))
-
-    def going(s):
-        return ~s.converged & (s.iters < cfg.max_iters)
-
-    def finish(s):
-        a = going(s)
-        # fill past the problems still going with one that has stopped (it runs 0 more)
-        idx = jnp.nonzero(a, size=chunk, fill_value=jnp.argmin(a))[0]
-        take = functools.partial(jax.tree.map, lambda x: x[idx])
-        sub = run(take(problem), lo[idx], hi[idx], take(s), cfg.max_iters)
-        return jax.tree.map(lambda x, y: x.at[idx].set(y), s, sub)
-
-    if cfg.lockstep_iters < cfg.max_iters:
-        s = jax.lax.while_loop(lambda s: going(s).any(), finish, s)
-    cost = jax.vmap(lambda p, s: objective(p, cfg, s.x, s.f))(problem, s)
-    return s.replace(cost=cost)
-
-
-# Smaller batches run in plain lockstep: little to gain, and the second loop is more to
-# compile (a closed-loop rollout at batch 2 in CI).
-COMPACT_MIN_BATCH = 64
+    s = batching.compacted(_step(cfg), (problem, lo, hi), s, cfg.max_iters,
+                           cfg.lockstep_iters, cfg.straggler_chunk)
+    return s.replace(cost=jax.vmap(lambda p, s: objective(p, cfg, s.x, s.f))(problem, s))
 
 
 @functools.lru_cache(maxsize=64)
 def _solver(cfg: CentroidalConfig):
-    """solve's core for one configuration: _one, and _batch as its vmap rule."""
-    one = jax.custom_batching.custom_vmap(lambda problem, s: _one(problem, cfg, s))
-
-    @one.def_vmap
-    def rule(axis_size, in_batched, problem, s):
-        def full(x, batched):
-            return x if batched else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
-
-        problem, s = jax.tree.map(full, (problem, s), tuple(in_batched))
-        if axis_size < COMPACT_MIN_BATCH:
-            out = jax.vmap(lambda p, s: _one(p, cfg, s))(problem, s)
-        else:
-            out = _batch(problem, cfg, s)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return one
+    return batching.batched_solver(lambda problem, s: _one(problem, cfg, s),
+                                   lambda problem, s: _batch(problem, cfg, s))
 
 
 @full_precision
@@ -358,7 +312,7 @@ def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
     """ADMM solution of one problem (vmap for a batch). init: a warm start
     (warm_start(problem, previous)) or None for the cold start. Under vmap the
     iterations per problem are the same as for one problem, and a batch of at least
-    COMPACT_MIN_BATCH does not wait for its slowest problem (see _batch;
+    batching.COMPACT_MIN_BATCH does not wait for its slowest problem (see _batch;
     cfg.lockstep_iters 0: plain vmap at any size)."""
     s = cold_start(problem) if init is None else init
     if cfg.lockstep_iters == 0:

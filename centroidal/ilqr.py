@@ -20,12 +20,14 @@ vmapped batch keeps each problem's own count.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
+from centroidal import batching
 from mjx_solo import pytree
 from mjx_solo.precision import full_precision
 
@@ -38,10 +40,18 @@ class ILQRConfig:
     mu_min: float = 1e-9
     mu_max: float = 1e6
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
+    # Under vmap (batching.compacted): the batch iterates lockstep_iters together, then
+    # the problems still going are finished straggler_chunk of the batch at a time
+    # (lockstep_iters >= max_iters: plain vmap, the batch runs to its slowest).
+    lockstep_iters: int = 4
+    straggler_chunk: float = 0.25
 
     def validate(self) -> None:
         if self.max_iters < 1 or not self.alphas or min(self.alphas) <= 0:
             raise ValueError("ILQRConfig needs max_iters >= 1 and positive alphas")
+        if self.lockstep_iters < 0 or not 0 < self.straggler_chunk <= 1:
+            raise ValueError(f"ILQRConfig needs lockstep_iters >= 0 and straggler_chunk in "
+                             f"(0, 1], got {self.lockstep_iters}, {self.straggler_chunk}")
 
 
 @dataclass(frozen=True)
@@ -174,19 +184,28 @@ def _forward(prob, params, x, u, k, K, alpha):
 
 @full_precision
 def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolution:
-    """iLQR from controls u_init (T, nu) (a warm start: the previous solution shifted)."""
+    """iLQR from controls u_init (T, nu) (a warm start: the previous solution shifted).
+    Under vmap each problem gets the iterations it would get alone, and a batch of at
+    least batching.COMPACT_MIN_BATCH does not wait for its slowest problem. The
+    problem's functions take every traced value through params (they are compiled in
+    as constants of the loop)."""
     x = rollout(prob, params, x0, u_init)
     cost = total_cost(prob, params, x, u_init)
     T, nu = u_init.shape
     ndx = prob.difference(x0, x0).shape[0]
     costs = jnp.full(cfg.max_iters + 1, jnp.inf, u_init.dtype).at[0].set(cost)
-    alphas = jnp.asarray(cfg.alphas, u_init.dtype)
     s = ILQRSolution(x=x, u=u_init, K=jnp.zeros((T, nu, ndx), u_init.dtype), cost=cost,
                      costs=costs, iters=jnp.array(0), mu=jnp.asarray(cfg.mu_init, u_init.dtype),
                      converged=jnp.array(False))
-    s = pytree.batched_like(s, (x0, u_init))  # one batching pass of the loop under vmap
+    if cfg.lockstep_iters >= cfg.max_iters:
+        return _one(prob, cfg, params, s)
+    return _solver(prob, cfg)(params, s)
 
-    def body(s: ILQRSolution) -> ILQRSolution:
+
+def _step(prob: ILQRProblem, cfg: ILQRConfig):
+    """One iLQR iteration of one problem: step(params, s) -> s."""
+    def body(params, s: ILQRSolution) -> ILQRSolution:
+        alphas = jnp.asarray(cfg.alphas, s.u.dtype)
         lin = _linearise(prob, params, s.x, s.u)
         k, K = _backward(*lin, s.mu)
         xs, us, cs = jax.vmap(lambda a: _forward(prob, params, s.x, s.u, k, K, a))(alphas)
@@ -207,4 +226,19 @@ def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolutio
         return s.replace(x=x_new, u=u_new, K=K, cost=cost, iters=s.iters + 1, mu=mu,
                          costs=s.costs.at[s.iters + 1].set(cost), converged=converged)
 
-    return jax.lax.while_loop(lambda s: (s.iters < cfg.max_iters) & ~s.converged, body, s)
+    return body
+
+
+def _one(prob, cfg, params, s: ILQRSolution) -> ILQRSolution:
+    s = pytree.batched_like(s, (s.x, s.u))  # one batching pass of the loop under vmap
+    return batching.iterate(_step(prob, cfg), params, s, cfg.max_iters)
+
+
+@functools.lru_cache(maxsize=64)
+def _solver(prob: ILQRProblem, cfg: ILQRConfig):
+    """The loop of solve for one problem type: per problem, and under vmap without
+    waiting for the batch's slowest problem (batching.compacted)."""
+    return batching.batched_solver(
+        lambda params, s: _one(prob, cfg, params, s),
+        lambda params, s: batching.compacted(_step(prob, cfg), params, s, cfg.max_iters,
+                                             cfg.lockstep_iters, cfg.straggler_chunk))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from centroidal import admm, dynamics, ocp, scenarios
+from centroidal import admm, batching, dynamics, ocp, scenarios
 from centroidal.contact_plan import contact_plan
 from centroidal.gaits import GAITS, get_gait
 
@@ -161,7 +161,7 @@ def test_straggler_compaction_gives_the_plain_vmap_solutions():
 
     gait, cfg = get_gait("trot"), ocp.default_config("trot")
     probs, sols = scenarios.follow_plans(gait, cfg, [0.5, 0.0, 0.0], 8, _solver(cfg))
-    n = 2 * admm.COMPACT_MIN_BATCH
+    n = 2 * batching.COMPACT_MIN_BATCH
     noise = np.random.default_rng(1).normal(size=(n, 9)) * np.repeat([0.005, 0.05, 0.005], 3)
     batch = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), probs[-1])
     batch = batch.replace(x0=batch.x0 + jnp.asarray(noise, jnp.float32))

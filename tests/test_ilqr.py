@@ -109,6 +109,39 @@ def test_batched_equals_looped_and_no_recompile(attitude):
     assert vsolve._cache_size() == 1
 
 
+def test_straggler_compaction_gives_the_plain_vmap_solutions(attitude):
+    """A batch of 64 rotations of 0.3-3.2 rad with random spins (4 to 21 iterations):
+    lockstep for 5, then chunks of 7, against plain vmap (the whole batch to its
+    slowest) and one by one."""
+    from centroidal import batching
+
+    prob, cfg, solve = attitude
+    rng = np.random.default_rng(2)
+    n = batching.COMPACT_MIN_BATCH
+
+    def start(i):
+        axis = rng.normal(size=3)
+        w = (0.3 + 2.9 * i / n) * axis / np.linalg.norm(axis)
+        return jnp.concatenate([K.quat_exp(jnp.asarray(w)), jnp.asarray(rng.normal(size=3) * 3.0)])
+
+    x0 = jnp.stack([start(i) for i in range(n)])
+
+    def vsolve(c):
+        return jax.jit(jax.vmap(lambda x: ilqr.solve(prob, c, None, x, jnp.zeros((T, 3)))))(x0)
+
+    plain = vsolve(ilqr.ILQRConfig(max_iters=30, tol=1e-6, lockstep_iters=30))
+    out = vsolve(ilqr.ILQRConfig(max_iters=30, tol=1e-6, lockstep_iters=5, straggler_chunk=0.1))
+    it = np.asarray(out.iters)
+    assert (it > 5).sum() > 2 * 7, it  # several chunk rounds
+    np.testing.assert_array_equal(it, plain.iters)
+    np.testing.assert_allclose(out.u, plain.u, atol=1e-5)
+    np.testing.assert_allclose(out.costs, plain.costs, rtol=1e-5)
+    i = int(np.argmax(it))
+    one = solve(x0[i])
+    assert int(one.iters) == it[i]
+    np.testing.assert_allclose(one.u, out.u[i], atol=1e-4)
+
+
 def test_unified_terminal_residual_gives_the_same_solution():
     """terminal_residual=None: residual(x_T, 0, T) is the terminal residual."""
     with jax.enable_x64(True):
