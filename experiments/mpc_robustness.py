@@ -90,8 +90,10 @@ def main() -> None:
                   f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
     if args.no_write:
         return
-    # this device's rows of other gaits or batch sizes stay (a jump-only rerun keeps trot's)
-    path = merge_rows("mpc_robustness", rows, ("gait", "n"), drop_others=args.drop_other_devices)
+    # this device's rows of other gaits, batch sizes or factors stay (a jump-only rerun
+    # keeps trot's, a rerun of some factors the others)
+    path = merge_rows("mpc_robustness", rows, ("gait", "n", "factor"),
+                      drop_others=args.drop_other_devices)
     print("wrote", path)
     plot(json.loads(path.read_text())["rows"], curves, RESULTS / "mpc_robustness.png")
 
