@@ -7,10 +7,11 @@ and wrong for a Riccati sweep, a Gauss-Jordan inverse, a null-space projection o
 contact solver: the centroidal ADMM stops at a dynamics residual of 1e-3, the
 perturbation sampler promises A_c [dq; dv] = 0 to 1e-6. A CPU computes in full
 float32 whatever the setting, so without this module the numbers measured on the CPU
-would not be those a GPU computes. How much TF32 changes the GPU's iterations and
-speed is measured by `python -m experiments.bench_centroidal --precisions highest
-default` (not yet run on a GPU at this writing: the GPU rows of bench_centroidal.json
-are from older code, so their iteration counts do not compare with the CPU's).
+would not be those a GPU computes. `python -m experiments.bench_centroidal
+--precisions highest default` compares the two: on an H200 (2026-12-20) jump replans
+took the same iterations either way (24.5-24.6 on average) and TF32 was 8% (batch 4096)
+to 21% (16384) faster. Full float32 stays the default for its guarantees; what TF32
+does to the sampler's null space and to the physics on a GPU is not measured.
 
 `full_precision` runs a function with jax's default matmul precision set to
 "highest" while it is traced: every dot product it builds, in our code and inside
