@@ -313,9 +313,9 @@ def solve(problem: CentroidalProblem, cfg: CentroidalConfig,
     (warm_start(problem, previous)) or None for the cold start. Under vmap the
     iterations per problem are the same as for one problem, and a batch of at least
     batching.COMPACT_MIN_BATCH does not wait for its slowest problem (see _batch;
-    cfg.lockstep_iters 0: plain vmap at any size)."""
+    batching.plain settings: plain vmap at any size)."""
     s = cold_start(problem) if init is None else init
-    if cfg.lockstep_iters == 0:
+    if batching.plain(cfg.lockstep_iters, cfg.max_iters):
         return _one(problem, cfg, s)
     return _solver(cfg)(problem, s)
 

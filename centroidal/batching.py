@@ -29,6 +29,19 @@ from mjx_solo.precision import full_precision
 COMPACT_MIN_BATCH = 64
 
 
+def check_settings(owner: str, lockstep_iters: int, straggler_chunk: float) -> None:
+    """Clear error for impossible compaction settings of a solver configuration."""
+    if lockstep_iters < 0 or not 0 < straggler_chunk <= 1:
+        raise ValueError(f"{owner} needs lockstep_iters >= 0 and straggler_chunk in (0, 1], "
+                         f"got {lockstep_iters}, {straggler_chunk}")
+
+
+def plain(lockstep_iters: int, max_iters: int) -> bool:
+    """Compaction off: lockstep_iters 0 or at least max_iters (plain vmap, the batch runs
+    to its slowest problem)."""
+    return lockstep_iters == 0 or lockstep_iters >= max_iters
+
+
 def iterate(step: Callable, operands, s, cap):
     """One problem: step until it converges or has used cap iterations."""
     return jax.lax.while_loop(lambda s: (s.iters < cap) & ~s.converged,

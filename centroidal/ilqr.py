@@ -42,16 +42,14 @@ class ILQRConfig:
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
     # Under vmap (batching.compacted): the batch iterates lockstep_iters together, then
     # the problems still going are finished straggler_chunk of the batch at a time
-    # (lockstep_iters >= max_iters: plain vmap, the batch runs to its slowest).
+    # (batching.plain: 0 or >= max_iters, plain vmap).
     lockstep_iters: int = 4
     straggler_chunk: float = 0.25
 
     def validate(self) -> None:
         if self.max_iters < 1 or not self.alphas or min(self.alphas) <= 0:
             raise ValueError("ILQRConfig needs max_iters >= 1 and positive alphas")
-        if self.lockstep_iters < 0 or not 0 < self.straggler_chunk <= 1:
-            raise ValueError(f"ILQRConfig needs lockstep_iters >= 0 and straggler_chunk in "
-                             f"(0, 1], got {self.lockstep_iters}, {self.straggler_chunk}")
+        batching.check_settings("ILQRConfig", self.lockstep_iters, self.straggler_chunk)
 
 
 @dataclass(frozen=True)
@@ -197,7 +195,7 @@ def solve(prob: ILQRProblem, cfg: ILQRConfig, params, x0, u_init) -> ILQRSolutio
     s = ILQRSolution(x=x, u=u_init, K=jnp.zeros((T, nu, ndx), u_init.dtype), cost=cost,
                      costs=costs, iters=jnp.array(0), mu=jnp.asarray(cfg.mu_init, u_init.dtype),
                      converged=jnp.array(False))
-    if cfg.lockstep_iters >= cfg.max_iters:
+    if batching.plain(cfg.lockstep_iters, cfg.max_iters):
         return _one(prob, cfg, params, s)
     return _solver(prob, cfg)(params, s)
 

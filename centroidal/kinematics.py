@@ -238,7 +238,6 @@ class Kinematics:
         return jax.jvp(lambda e: fn(integrate(q, v, e)), (jnp.zeros((), q.dtype),),
                        (jnp.ones((), q.dtype),))
 
-    @full_precision
     def feet_vel(self, q, v):
         """(4, 3) foot velocities (world)."""
         return self._along(self.feet_pos, q, v)[1]
@@ -310,7 +309,6 @@ class Kinematics:
         k = (i_w + m[:, None] * jnp.cross(p - c, dp - vc)).sum(0)
         return c, vc, k / m.sum()
 
-    @full_precision
     def centroidal_state(self, q, v):
         """(9,) [c, c_dot, h] as the centroidal problem takes it."""
         return jnp.concatenate(self.centroidal(q, v))

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from centroidal import batching
 from centroidal import kinematics as K
 from centroidal.contact_plan import ContactPlan
 from centroidal.gaits import Gait, get_gait
@@ -88,7 +89,7 @@ class CentroidalConfig:
     #                        exceeds the other this many times (0 disables it)
     # Under vmap (see admm.solve): the whole batch runs lockstep_iters iterations
     # together, then the problems still going are gathered, straggler_chunk of the batch
-    # at a time, and finished alone (0: plain vmap, the batch runs to its slowest).
+    # at a time, and finished alone (batching.plain: 0 or >= max_iters, plain vmap).
     lockstep_iters: int = 32
     straggler_chunk: float = 0.0625
 
@@ -100,9 +101,7 @@ class CentroidalConfig:
                              f"{self.rho_scale}")
         if self.max_iters < 1 or self.inner_iters < 1:
             raise ValueError("max_iters and inner_iters must be >= 1")
-        if self.lockstep_iters < 0 or not 0 < self.straggler_chunk <= 1:
-            raise ValueError(f"lockstep_iters must be >= 0 and straggler_chunk in (0, 1], got "
-                             f"{self.lockstep_iters}, {self.straggler_chunk}")
+        batching.check_settings("CentroidalConfig", self.lockstep_iters, self.straggler_chunk)
         if not (self.box_xy > 0 and self.box_z[0] < self.box_z[1]):
             raise ValueError("the CoM box needs box_xy > 0 and box_z[0] < box_z[1]")
         w = self.weights

@@ -122,7 +122,6 @@ class WholeBodyController:
         tau = jnp.clip(tau, -self.torque_limit, self.torque_limit)
         return tau, tau_ff, q_des[7:], v_des[6:]
 
-    @full_precision
     def torque(self, q_des, v_des, a_des, f, q, v, contact=None):
         """(12,) eq. 3 at the measured q (19,), v (18,), clipped to the torque limit."""
         return self.torque_parts(q_des, v_des, a_des, f, q, v, contact)[0]

@@ -200,7 +200,6 @@ class SoloEnv:
         acc = d.sensordata[self.ids.acc_adr:self.ids.acc_adr + 3]
         return jnp.concatenate([acc, d.qvel[3:6], d.qpos[7:], d.qvel[6:]])
 
-    @full_precision
     def measure(self, state: EnvState) -> tuple[jax.Array, EnvState]:
         """Noisy (30,) measurement and the state with its noise key advanced."""
         noisy, sensors = S.corrupt(self.config.noise, state.sensors,
@@ -211,7 +210,6 @@ class SoloEnv:
         """(4, 3) world positions of the foot frames (sphere centres)."""
         return state.data.xpos[self._foot_bodies]
 
-    @full_precision
     def base_velocity_local(self, state: EnvState) -> jax.Array:
         """(6,) base linear and angular velocity in the base frame."""
         return base_velocity_from_qv(state.data.qpos, state.data.qvel)
@@ -253,12 +251,10 @@ class SoloEnv:
         """() bool: a non-foot primitive (base box, upper-leg capsule) touches the floor."""
         return self._contact_active(state, self._body_geoms).any()
 
-    @full_precision
     def upright(self, state: EnvState) -> jax.Array:
         """() cosine of the angle between the base z axis and world z."""
         return quat_to_mat(state.data.qpos[3:7])[2, 2]
 
-    @full_precision
     def failure(self, state: EnvState) -> jax.Array:
         """() bool: fallen (height, tilt, body contact) or non-finite state."""
         f = self.config.failure
