@@ -11,7 +11,8 @@ m^2/s angular momentum / mass), warm-started from the steady previous solution
 batch-1 calls. --precisions highest default also times the batches >= 4096 with the
 device's default matmul precision (TF32 on an Ampere or newer GPU; see
 mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest problem
-(see admm.solve), both in the same run. Writes
+(see admm.solve), both in the same run and on the same problems (the steady state is
+computed once per gait, at the first precision). Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
 matmul_precision, lockstep_iters, solves_per_s, latency_ms, iters_mean, iters_max, converged,
 compile_s} and a plot beside it.
@@ -68,14 +69,20 @@ def main() -> None:
     precisions = args.precisions or [mp.PRECISION]
     for prec in precisions:
         mp._checked(prec)
+    steady = {}  # gait -> (problem, previous solution): the same problems for every variant
+
+    def steady_state(name):
+        if name not in steady:
+            gait, cfg0 = get_gait(name), ocp.default_config(name)
+            step = jax.jit(lambda p, prev: admm.replan(p, cfg0, prev))
+            probs, sols = scenarios.follow_plans(gait, cfg0,
+                                                 [command.get(name, 0.3), 0.0, 0.0], 13, step)
+            steady[name] = probs[-1], sols[-2]
+        return steady[name]
 
     def bench_gait(name, prec, bs, **over):
-        gait, cfg0 = get_gait(name), ocp.default_config(name)
         cfg = ocp.default_config(name, **over)
-        step = jax.jit(lambda p, prev: admm.replan(p, cfg0, prev))
-        probs, sols = scenarios.follow_plans(gait, cfg0, [command.get(name, 0.3), 0.0, 0.0],
-                                             13, step)
-        p_ss, prev_ss = probs[-1], sols[-2]
+        p_ss, prev_ss = steady_state(name)
         rows = []
         for warm in [True] + ([False] if args.cold else []):
             def one(p, prev):
@@ -114,15 +121,13 @@ def main() -> None:
                       f"{prec}{'' if cfg.lockstep_iters else ' plain vmap'}", flush=True)
         return rows
 
-    rows = []
+    rows, large = [], [b for b in batches if b >= 4096]
     for i, prec in enumerate(precisions):
-        bs = batches if i == 0 else [b for b in batches if b >= 4096]
         with mp.use(prec):
             for name in args.gaits:
-                rows += bench_gait(name, prec, bs)
+                rows += bench_gait(name, prec, batches if i == 0 else large)
                 if i == 0 and args.plain_vmap:
-                    rows += bench_gait(name, prec, [b for b in batches if b >= 4096],
-                                       lockstep_iters=0)
+                    rows += bench_gait(name, prec, large, lockstep_iters=0)
     if not args.no_write:
         path = write_results("bench_centroidal", rows)
         print("wrote", path)
