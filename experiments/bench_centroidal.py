@@ -33,8 +33,10 @@ def parse() -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="*", default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--cold", action="store_true", help="also time cold starts")
-    p.add_argument("--precisions", nargs="+", default=None, metavar="P",
-                   help="matmul precisions (highest, high, default); the first at every "
+    from mjx_solo.precision import CHOICES  # jax imported, no backend started
+
+    p.add_argument("--precisions", nargs="+", default=None, choices=CHOICES,
+                   help="matmul precisions; the first at every "
                         "batch, the others at the batches >= 4096 (default: the configured "
                         "one, mjx_solo.precision.PRECISION)")
     p.add_argument("--plain-vmap", action="store_true",
@@ -67,8 +69,6 @@ def main() -> None:
     print(f"{'gait':>6} {'start':>5} {'batch':>6} {'solves/s':>10} {'latency ms':>10} "
           f"{'iters':>6} {'max':>4} {'compile s':>9}  matmul")
     precisions = args.precisions or [mp.PRECISION]
-    for prec in precisions:
-        mp._checked(prec)
     steady = {}  # gait -> (problem, previous solution): the same problems for every variant
 
     def steady_state(name):

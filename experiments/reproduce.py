@@ -283,18 +283,21 @@ class Run:
     def lr_schedule(self, gait: str) -> str:
         return self._lr_schedule.get(gait, self._lr_schedule[None])
 
+    @staticmethod
+    def _policy_option(table: dict, network: str, gait: str) -> float:
+        """A per-gait option (table: gait or None -> value) that only the policies take."""
+        return table.get(gait, table[None]) if network == "policy" else 0.0
+
     def noise(self, network: str, gait: str) -> float:
         """Training input noise of a network on a gait: the policies get --input-noise
         (the estimator and the end-to-end network learn from the measurements, as in the
         paper)."""
-        return self._input_noise.get(gait, self._input_noise[None]) if network == "policy" \
-            else 0.0
+        return self._policy_option(self._input_noise, network, gait)
 
     def vector_floor(self, network: str, gait: str) -> float:
         """TrainConfig.vector_floor of a network on a gait: --vector-floor for the
         policies (it floors their state input), 0 for the others."""
-        return self._vector_floor.get(gait, self._vector_floor[None]) if network == "policy" \
-            else 0.0
+        return self._policy_option(self._vector_floor, network, gait)
 
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms and
