@@ -10,7 +10,7 @@ limit, cut to what is left of --budget-s. A step is skipped when less than --min
 is left, and a step that runs past its limit is killed with its whole process group,
 so a budget ends with the finished steps' results on disk and the rest said. The
 default order puts first what has no GPU rows yet (training, then the NMPC at batch
-8192); on a GPU the sizes are the paper's (training: 264,450 samples) and the issues'
+4096); on a GPU the sizes are the paper's (training: 264,450 samples) and the issues'
 batches, on a CPU each script's own small ones (training: 20,000 samples). Each step's
 output goes to --log-dir/STEP.log (default experiments/output/bench_all/); a table of
 step, status, seconds and return code is printed, and its rows {step, device, status,
@@ -48,15 +48,18 @@ STEPS: dict[str, Step] = {
     "train": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls", "8",
                                               "--vmapped", "1", "--epochs", "2"], 200,
                   cpu=CPU_TRAIN),
-    "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 300,
-                gpu=("--batches", "1", "4096", "8192")),
-    "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 120),
+    # H200 (2026-12-20): batch 1 and 4096 compile 106 s and 154 s (replan + rollout)
+    "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 420,
+                gpu=("--batches", "1", "4096")),
+    "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 300),
     "train_vmap": Step("experiments.bench_train", ["--networks", "policy_pd", "--unrolls", "1",
                                                    "--vmapped", "1", "5", "--epochs", "2"],
                        120, cpu=CPU_TRAIN),
     "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
+    # H200: three gaits at six batches, TF32 and plain vmap did not finish in 420 s
     "centroidal": Step("experiments.bench_centroidal", [], 420,
-                       gpu=("--precisions", "highest", "default", "--plain-vmap")),
+                       gpu=("--batches", "1", "1024", "4096", "16384",
+                            "--precisions", "highest", "default", "--plain-vmap")),
     "sim": Step("experiments.bench_sim", [], 150),
 }
 

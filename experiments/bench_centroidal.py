@@ -80,10 +80,13 @@ def main() -> None:
             steady[name] = probs[-1], sols[-2]
         return steady[name]
 
+    rows, large = [], [b for b in batches if b >= 4096]
+
     def bench_gait(name, prec, bs, **over):
+        """Times gait name at the batches bs; appends a row to rows and writes the file
+        after each (a run cut short keeps what it measured)."""
         cfg = ocp.default_config(name, **over)
         p_ss, prev_ss = steady_state(name)
-        rows = []
         for warm in [True] + ([False] if args.cold else []):
             def one(p, prev):
                 return admm.solve(p, cfg, admm.warm_start(p, prev) if warm else None)
@@ -119,16 +122,16 @@ def main() -> None:
                 print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
                       f"{prec}{'' if cfg.lockstep_iters else ' plain vmap'}", flush=True)
-        return rows
+                if not args.no_write:
+                    write_results("bench_centroidal", rows, complete=False)
 
-    rows, large = [], [b for b in batches if b >= 4096]
     for i, prec in enumerate(precisions):
         with mp.use(prec):
             for name in args.gaits:
-                rows += bench_gait(name, prec, batches if i == 0 else large)
+                bench_gait(name, prec, batches if i == 0 else large)
                 if i == 0 and args.plain_vmap:
-                    rows += bench_gait(name, prec, large, lockstep_iters=0)
-    if not args.no_write:
+                    bench_gait(name, prec, large, lockstep_iters=0)
+    if not args.no_write and rows:
         path = write_results("bench_centroidal", rows)
         print("wrote", path)
         plot(path)

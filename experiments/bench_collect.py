@@ -117,7 +117,9 @@ def main() -> None:
                   f"{row['kept_samples_per_s']:>10,.0f} {kept / b:>5.0%} {sim / wall:>9.1%} "
                   f"{compile_s:>9.1f} {nominal_s:>9.1f}", flush=True)
             del arrays
-    if not args.no_write:
+            if not args.no_write:  # after every row: a run cut short keeps what it measured
+                write_results("bench_collect", rows, complete=False)
+    if not args.no_write and rows:
         print("wrote", write_results("bench_collect", rows))
 
 

@@ -109,9 +109,9 @@ def main() -> None:
             print(f"{name:>6} {cfg.ilqr.max_iters:>7} {b:>6} {b / t:>10,.0f} {1e3 * t:>10.2f} "
                   f"{rtf:>8.2f} {compile_s:>9.1f} {roll_compile:>15.1f} {failed:>6.2f}", flush=True)
             if not args.no_write:  # after every row: a run cut short keeps what it measured
-                path = write_results("bench_mpc", rows)
+                write_results("bench_mpc", rows, complete=False)
     if not args.no_write and rows:
-        print("wrote", path)
+        print("wrote", write_results("bench_mpc", rows))
 
 
 if __name__ == "__main__":

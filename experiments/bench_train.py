@@ -82,16 +82,18 @@ def main(argv=None) -> None:
                 print(f"{name} unroll {unroll} x{k}: {r['epoch_s']:.3f} s/epoch, "
                       f"{r['steps_per_s']:.0f} steps/s, compile {r['compile_s']:.1f} s",
                       flush=True)
+                if not args.no_write:  # a run cut short keeps what it measured
+                    _write(rows, dev, complete=False)
     print(markdown_table(rows, ["device", "network", "unroll", "networks", "epoch_s", "steps_per_s",
                        "paper_500_epochs_s", "compile_s", "label"]))
-    if not args.no_write:
-        _write(rows, dev, flags)
+    if not args.no_write and rows:
+        print(f"wrote {_write(rows, dev)}")
 
 
 KEY = ("network", "unroll", "networks", "samples", "xla_flags", "label")
 
 
-def _write(rows, dev, flags) -> None:
+def _write(rows, dev, complete: bool = True):
     """Merge: this device's earlier rows of other settings (KEY) are kept; other
     devices' rows are kept by write_results."""
     import json
@@ -106,7 +108,7 @@ def _write(rows, dev, flags) -> None:
                    if r.get("device") == dev and tuple(r.get(k) for k in KEY) not in new]
         except (json.JSONDecodeError, KeyError, TypeError):
             old = []
-    print(f"wrote {write_results('bench_train', old + rows)}")
+    return write_results("bench_train", old + rows, complete=complete)
 
 
 if __name__ == "__main__":

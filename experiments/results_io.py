@@ -65,12 +65,17 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
-                  merge_other_devices: bool = True, **extra_meta) -> Path:
+                  merge_other_devices: bool = True, complete: bool = True,
+                  **extra_meta) -> Path:
     """Write rows; rows of other devices already in the file are kept (CPU + GPU). The
     devices replaced are this process's and every device the new rows name (a CPU run
-    also writes rows labelled "cpu (numpy)": rewriting them must not double them)."""
+    also writes rows labelled "cpu (numpy)": rewriting them must not double them).
+
+    A benchmark writes after every row with complete=False and once more at its end
+    (complete=True): a run cut off by a time limit keeps the rows it measured, and its
+    entry in meta["runs"] says "complete": false."""
     path = (out_dir or RESULTS) / f"{name}.json"
-    m = meta() | extra_meta
+    m = meta() | extra_meta | {"complete": complete}
     kept = []
     if merge_other_devices and path.exists():
         mine = {m["device"]} | {r.get("device") for r in rows}
@@ -83,7 +88,8 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
             kept, runs = [], []
     else:
         runs = []
-    m["runs"] = runs + [{k: m[k] for k in ("date", "git_commit", "device", "jax")}]
+    m["runs"] = runs + [{k: m[k] for k in ("date", "git_commit", "device", "jax",
+                                           "complete")}]
     atomic_write_text(path, json.dumps({"meta": m, "rows": kept + rows}, indent=1) + "\n")
     return path
 

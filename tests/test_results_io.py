@@ -17,3 +17,19 @@ def test_rewrite_replaces_every_device_it_writes(tmp_path):
     assert sorted(r["device"] for r in got) == sorted(["NVIDIA H100", dev, "cpu (numpy)"])
     write_results("timing", rows[:1], tmp_path)  # a file of this device alone
     assert len(json.loads(path.read_text())["rows"]) == 3  # the numpy row of the old run stays
+
+
+def test_rows_written_as_measured_then_complete(tmp_path):
+    """A benchmark writes after each row (complete=False) and once at its end: a run
+    cut off keeps its rows and its meta says it did not finish."""
+    path, rows = tmp_path / "bench.json", []
+    for i in range(2):
+        rows.append(dict(device=device_name(), batch=i))
+        write_results("bench", rows, tmp_path, complete=False)
+        got = json.loads(path.read_text())
+        assert [r["batch"] for r in got["rows"]] == list(range(i + 1))
+        assert got["meta"]["complete"] is False and got["meta"]["runs"][-1]["complete"] is False
+    write_results("bench", rows, tmp_path)
+    got = json.loads(path.read_text())
+    assert len(got["rows"]) == 2 and len(got["meta"]["runs"]) == 1
+    assert got["meta"]["runs"][0]["complete"] is True
