@@ -8,12 +8,13 @@ Each step is one benchmark script in its own process (experiments.bench_*; each 
 its own JSON under experiments/results/ as it does when run alone) with its own time
 limit, cut to what is left of --budget-s. A step is skipped when less than --min-step-s
 is left, and a step that runs past its limit is killed with its whole process group,
-so a budget ends with the finished steps' results on disk and the rest said. The
-default order puts first what has no GPU rows yet (training, then the NMPC at batch
-4096); on a GPU the sizes are the paper's (training: 264,450 samples) and the issues'
-batches, on a CPU each script's own small ones (training: 20,000 samples). Each step's
-output goes to --log-dir/STEP.log (default experiments/output/bench_all/); a table of
-step, status, seconds and return code is printed, and its rows {step, device, status,
+so a budget ends with the finished steps' results on disk and the rest said (the
+benchmarks write a row as soon as it is measured). The default order puts first what
+has no GPU rows yet (the five networks of a gait trained side by side, then the NMPC
+at batch 4096); on a GPU the sizes are the paper's (training: 264,450 samples) and the
+issues' batches, on a CPU each script's own small ones (training: 20,000 samples).
+Each step's output goes to --log-dir/STEP.log (default experiments/output/bench_all/);
+a table of step, status, seconds and return code is printed, and its rows {step, device, status,
 seconds, rc, limit_s} go to experiments/results/bench_all.json (--no-write: not).
 
 This process never initialises a JAX backend (on a GPU that would take the memory the
@@ -45,6 +46,10 @@ class Step(NamedTuple):
 CPU_TRAIN = ("--samples", "20000")
 # in the default order
 STEPS: dict[str, Step] = {
+    # the five networks of a gait side by side (reproduce --train-procs 5)
+    "train_procs": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls",
+                                                    "8", "--processes", "5", "--epochs", "10"],
+                        240, cpu=CPU_TRAIN),
     "train": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls", "8",
                                               "--vmapped", "1", "--epochs", "2"], 200,
                   cpu=CPU_TRAIN),

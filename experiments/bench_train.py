@@ -11,15 +11,31 @@ first epoch compiles and is timed apart (`compile_s`), then --epochs epochs are 
 networks; `paper_500_epochs_s` = 500 x epoch_s, the time of the paper's 500 epochs.
 `xla_flags` records the XLA_FLAGS of the process, so runs with other compiler flags
 (e.g. CUDA graphs for loops) can be compared: run the script once per setting.
-Rows {device, network, unroll, networks, epoch_s, steps_per_s, compile_s, xla_flags}
-go to experiments/results/bench_train.json.
+
+    python -m experiments.bench_train --networks policy_torque policy_structured \
+        policy_pd estimator end_to_end --processes 5 --unrolls 8 --epochs 10
+
+trains the networks side by side in 5 processes, as `experiments.reproduce
+--train-procs 5` does: each child compiles, waits at a barrier until all of its wave
+have compiled, then times its epochs while the others run (`processes` = P in its
+row). A row with network "set" gives the projected time of the paper's 500 epochs of
+them all (per wave of P networks the slowest one's, summed over waves) and
+`overlap`, the share of the timed span in which every child of a wave was timing.
+Rows {device, network, unroll, networks, processes, epoch_s, steps_per_s, compile_s,
+xla_flags} go to experiments/results/bench_train.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
@@ -38,23 +54,60 @@ def parse(argv=None) -> argparse.Namespace:
                    help="networks (seeds) trained together by vmap")
     p.add_argument("--samples", type=int, default=264_450)
     p.add_argument("--epochs", type=int, default=3, help="timed epochs after the first")
+    p.add_argument("--processes", type=int, default=1,
+                   help="train the --networks side by side in this many processes, one "
+                        "network each (1: one after another in this process)")
     p.add_argument("--label", default="", help="free text stored with the rows")
     p.add_argument("--no-write", action="store_true")
+    # a child of --processes: its barrier directory, wave size and row file
+    p.add_argument("--barrier", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--wave", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--row-out", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
-    if a.epochs < 1 or a.samples < 1 or min(a.unrolls) < 1 or min(a.vmapped) < 1:
-        p.error("--epochs, --samples, --unrolls and --vmapped must be >= 1")
+    if a.epochs < 1 or a.samples < 1 or min(a.unrolls) < 1 or min(a.vmapped) < 1 \
+            or a.processes < 1:
+        p.error("--epochs, --samples, --unrolls, --vmapped and --processes must be >= 1")
+    if a.processes > 1 and a.vmapped != [1]:
+        p.error("--processes trains one network per process: leave --vmapped at 1")
     return a
 
 
-def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int) -> dict:
+BARRIER_TIMEOUT_S = 900.0
+
+
+def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int,
+            barrier: tuple[Path, int] | None = None) -> dict:
     """1 + `epochs` epochs of learning.train.train_many, timed by its own per-epoch wall
-    times (curves["epoch_s"]; the first includes the compile)."""
+    times (curves["epoch_s"]; the first includes the compile). barrier (directory,
+    wave size): after the compiling epoch, wait until the wave's processes have all
+    compiled (a file each in the directory), then time `epochs` more in a second call
+    (train_many's compiled functions are cached per configuration)."""
     from learning import train as T
 
     network, space = NETWORKS[name]
     cfg = T.TrainConfig(network=network, action_space=space, unroll=unroll, epochs=1 + epochs)
-    res = T.train_many(cfg, data, tuple(range(vmapped)), verbose=False)
-    compile_s, times = res.curves["epoch_s"][0], res.curves["epoch_s"][1:]
+    seeds = tuple(range(vmapped))
+    extra = {}
+    if barrier is None:
+        res = T.train_many(cfg, data, seeds, verbose=False)
+        compile_s, times = res.curves["epoch_s"][0], res.curves["epoch_s"][1:]
+    else:
+        folder, wave = barrier
+        first = T.train_many(T.TrainConfig(**{**cfg.to_json(), "epochs": 1}), data, seeds,
+                             verbose=False)
+        compile_s = first.curves["epoch_s"][0]
+        (folder / f"ready-{name}").touch()
+        deadline = time.monotonic() + BARRIER_TIMEOUT_S
+        while len(list(folder.glob("ready-*"))) < wave:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{name}: the other trainings of the wave did not "
+                                   f"compile within {BARRIER_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
+        t_start = time.time()
+        res = T.train_many(T.TrainConfig(**{**cfg.to_json(), "epochs": epochs}), data, seeds,
+                           verbose=False)
+        times = res.curves["epoch_s"]
+        extra = dict(t_start=t_start, t_end=time.time())
     epoch_s = statistics.median(times)
     k, t = data["state"].shape[:2]
     train_idx, _ = T.split_rollouts(k, cfg.test_fraction, cfg.split_seed)
@@ -63,7 +116,76 @@ def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int) -> di
                 samples=int(data["state"].shape[0] * data["state"].shape[1]),
                 steps_per_epoch=steps, epoch_s=round(epoch_s, 4),
                 steps_per_s=round(vmapped * steps / epoch_s, 1),
-                paper_500_epochs_s=round(500 * epoch_s, 1), compile_s=round(compile_s, 2))
+                paper_500_epochs_s=round(500 * epoch_s, 1), compile_s=round(compile_s, 2),
+                **extra)
+
+
+def side_by_side(args, dev: str, flags: str) -> list[dict]:
+    """--processes P: per unroll, the networks in waves of P child processes
+    (experiments.bench_train itself, one network each, sharing the device); their rows
+    (processes = P) and one "set" row per unroll."""
+    rows = []
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    for unroll in args.unrolls:
+        set_s, overlaps = 0.0, []
+        for w in range(0, len(args.networks), args.processes):
+            wave = args.networks[w:w + args.processes]
+            with tempfile.TemporaryDirectory(prefix="bench_train.") as tmp:
+                procs = {}
+                for name in wave:
+                    cmd = [sys.executable, "-m", "experiments.bench_train", "--networks",
+                           name, "--unrolls", str(unroll), "--samples", str(args.samples),
+                           "--epochs", str(args.epochs), "--no-write", "--barrier", tmp,
+                           "--wave", str(len(wave)), "--row-out", f"{tmp}/{name}.json"]
+                    log = open(f"{tmp}/{name}.log", "w")
+                    procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                    env=env), log)
+                failed = _wait_all(procs)
+                if failed:
+                    tails = {n: Path(f"{tmp}/{n}.log").read_text()[-800:] for n in failed}
+                    raise RuntimeError(f"training in a side process failed: {tails}")
+                got = [json.loads(Path(f"{tmp}/{n}.json").read_text()) for n in wave]
+            spans = [(r.pop("t_start"), r.pop("t_end")) for r in got]
+            longest = max(b - a for a, b in spans)
+            both = min(b for _, b in spans) - max(a for a, _ in spans)
+            overlaps.append(max(0.0, both) / longest if longest > 0 else 0.0)
+            set_s += max(r["paper_500_epochs_s"] for r in got)
+            for r in got:
+                rows.append(dict(device=dev, **r, processes=len(wave), xla_flags=flags,
+                                 label=args.label))
+                print(f"{r['network']} unroll {unroll} ({len(wave)} processes): "
+                      f"{r['epoch_s']:.3f} s/epoch, {r['steps_per_s']:.0f} steps/s, "
+                      f"compile {r['compile_s']:.1f} s", flush=True)
+        rows.append(dict(device=dev, network="set", unroll=unroll, networks=1,
+                         processes=args.processes, samples=rows[-1]["samples"],
+                         set_networks=list(args.networks),
+                         paper_500_epochs_s=round(set_s, 1),
+                         overlap=round(min(overlaps), 3), xla_flags=flags, label=args.label))
+        print(f"{len(args.networks)} networks, {args.processes} processes, unroll {unroll}: "
+              f"500 epochs of them all {set_s:.0f} s (timed spans overlap "
+              f"{min(overlaps):.0%})", flush=True)
+    return rows
+
+
+def _wait_all(procs: dict) -> list[str]:
+    """Wait for the child processes {name: (Popen, log)}; when one fails, the others
+    are stopped. The names of those that failed."""
+    failed = []
+    try:
+        while procs and not failed:
+            for name, (p, log) in list(procs.items()):
+                if p.poll() is not None:
+                    log.close()
+                    del procs[name]
+                    if p.returncode:
+                        failed.append(name)
+            time.sleep(0.2)
+    finally:
+        for p, log in procs.values():  # after a failure or an interrupt
+            p.kill()
+            p.wait()
+            log.close()
+    return failed
 
 
 def main(argv=None) -> None:
@@ -72,13 +194,28 @@ def main(argv=None) -> None:
     from experiments.results_io import device_name, markdown_table
 
     dev, flags = device_name(), os.environ.get("XLA_FLAGS", "")
+    if args.processes > 1:
+        rows = side_by_side(args, dev, flags)
+        print(markdown_table(rows, ["device", "network", "unroll", "processes", "epoch_s",
+                                    "steps_per_s", "paper_500_epochs_s", "compile_s"]))
+        if not args.no_write:
+            print(f"wrote {_write(rows, dev)}")
+        return
     data = synthetic_dataset(args.samples)
+    if args.barrier:  # a child of --processes
+        r = measure(args.networks[0], args.unrolls[0], 1, data, args.epochs,
+                    (Path(args.barrier), args.wave))
+        from experiments.results_io import atomic_write_text
+
+        atomic_write_text(Path(args.row_out), json.dumps(r))
+        return
     rows = []
     for name in args.networks:
         for unroll in args.unrolls:
             for k in args.vmapped:
                 r = measure(name, unroll, k, data, args.epochs)
-                rows.append(dict(device=dev, **r, xla_flags=flags, label=args.label))
+                rows.append(dict(device=dev, **r, processes=1, xla_flags=flags,
+                                 label=args.label))
                 print(f"{name} unroll {unroll} x{k}: {r['epoch_s']:.3f} s/epoch, "
                       f"{r['steps_per_s']:.0f} steps/s, compile {r['compile_s']:.1f} s",
                       flush=True)
@@ -90,22 +227,24 @@ def main(argv=None) -> None:
         print(f"wrote {_write(rows, dev)}")
 
 
-KEY = ("network", "unroll", "networks", "samples", "xla_flags", "label")
+KEY = ("network", "unroll", "networks", "processes", "samples", "xla_flags", "label")
+
+
+def _key(r: dict) -> tuple:
+    return tuple(r.get(k, 1 if k == "processes" else None) for k in KEY)  # older rows: 1
 
 
 def _write(rows, dev, complete: bool = True):
     """Merge: this device's earlier rows of other settings (KEY) are kept; other
     devices' rows are kept by write_results."""
-    import json
-
     from experiments.results_io import RESULTS, write_results
 
-    old, new = [], {tuple(r.get(k) for k in KEY) for r in rows}
+    old, new = [], {_key(r) for r in rows}
     path = RESULTS / "bench_train.json"
     if path.exists():
         try:
             old = [r for r in json.loads(path.read_text())["rows"]
-                   if r.get("device") == dev and tuple(r.get(k) for k in KEY) not in new]
+                   if r.get("device") == dev and _key(r) not in new]
         except (json.JSONDecodeError, KeyError, TypeError):
             old = []
     return write_results("bench_train", old + rows, complete=complete)
