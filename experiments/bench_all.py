@@ -60,6 +60,11 @@ STEPS: dict[str, Step] = {
     "train_vmap": Step("experiments.bench_train", ["--networks", "policy_pd", "--unrolls", "1",
                                                    "--vmapped", "1", "5", "--epochs", "2"],
                        120, cpu=CPU_TRAIN),
+    # the epoch's minibatch loop as one CUDA graph (XLA command buffers for while loops)
+    "train_graphs": Step("experiments.bench_train", [
+        "--networks", "policy_pd", "estimator", "end_to_end", "--unrolls", "8", "--epochs",
+        "2", "--xla-flags=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"], 150,
+        cpu=CPU_TRAIN),
     "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
     # H200: three gaits at six batches, TF32 and plain vmap did not finish in 420 s
     "centroidal": Step("experiments.bench_centroidal", [], 420,

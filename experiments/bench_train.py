@@ -57,6 +57,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--processes", type=int, default=1,
                    help="train the --networks side by side in this many processes, one "
                         "network each (1: one after another in this process)")
+    p.add_argument("--xla-flags", default="",
+                   help="appended to XLA_FLAGS before JAX starts (rows record the result), "
+                        "e.g. --xla-flags=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
     p.add_argument("--label", default="", help="free text stored with the rows")
     p.add_argument("--no-write", action="store_true")
     # a child of --processes: its barrier directory, wave size and row file
@@ -190,6 +193,8 @@ def _wait_all(procs: dict) -> list[str]:
 
 def main(argv=None) -> None:
     args = parse(argv)
+    if args.xla_flags:  # before the first import of jax (the children inherit it)
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {args.xla_flags}".strip()
     from experiments.bench_scaling import synthetic_dataset
     from experiments.results_io import device_name, markdown_table
 
