@@ -66,9 +66,10 @@ STEPS: dict[str, Step] = {
         "2", "--xla-flags=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"], 150,
         cpu=CPU_TRAIN),
     "mpc_gaits": Step("experiments.bench_mpc", ["--gaits", "jump", "bound"], 200),
-    # H200: three gaits at six batches, TF32 and plain vmap did not finish in 420 s
+    # H200: three gaits at six batches, TF32 and plain vmap did not finish in 420 s (a
+    # batch compiles in 8-32 s); rows are written as they come
     "centroidal": Step("experiments.bench_centroidal", [], 420,
-                       gpu=("--batches", "1", "1024", "4096", "16384",
+                       gpu=("--batches", "1", "4096", "16384",
                             "--precisions", "highest", "default", "--plain-vmap")),
     "sim": Step("experiments.bench_sim", [], 150),
 }
