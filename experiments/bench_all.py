@@ -71,6 +71,12 @@ STEPS: dict[str, Step] = {
     "centroidal": Step("experiments.bench_centroidal", [], 420,
                        gpu=("--batches", "1", "4096", "16384",
                             "--precisions", "highest", "default", "--plain-vmap")),
+    # the compaction's settings for jump (the slowest gait) on a GPU, whose cost is far
+    # from linear in the batch (the defaults were set on the CPU)
+    "centroidal_tuning": Step("experiments.bench_centroidal", ["--gaits", "jump"], 300,
+                              gpu=("--batches", "4096", "16384", "--compaction", "24:0.125",
+                                   "40:0.0625", "48:0.125", "32:0.25"),
+                              cpu=("--batches", "64", "--repeats", "2")),
     "sim": Step("experiments.bench_sim", [], 150),
 }
 

@@ -11,11 +11,14 @@ m^2/s angular momentum / mass), warm-started from the steady previous solution
 batch-1 calls. --precisions highest default also times the batches >= 4096 with the
 device's default matmul precision (TF32 on an Ampere or newer GPU; see
 mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest problem
-(see admm.solve), both in the same run and on the same problems (the steady state is
-computed once per gait, at the first precision). Writes
+(see admm.solve), --compaction L:F ... with other compaction settings (L iterations in
+lockstep, then chunks of F x the batch: CentroidalConfig.lockstep_iters and
+straggler_chunk; the default 32:0.0625 suits the CPU, whose cost is about linear in the
+batch, a GPU's is not), all in the same run and on the same problems (the steady state
+is computed once per gait, at the first precision). Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
-matmul_precision, lockstep_iters, solves_per_s, latency_ms, iters_mean, iters_max, converged,
-compile_s} and a plot beside it.
+matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
+iters_max, converged, compile_s} and a plot beside it.
 """
 
 from __future__ import annotations
@@ -25,6 +28,27 @@ import os
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # quiet XLA cache-loader logs
+
+
+# a run leaves this device's rows of other settings (bench_all's centroidal, then its
+# compaction tuning); rows from before a field: the device's default precision, plain
+# vmap, the one chunk size there was
+KEY = dict(gait=None, batch=None, warm=None, matmul_precision="default", lockstep_iters=0,
+           straggler_chunk=0.0625)
+
+
+def _compaction(text: str) -> tuple[int, float]:
+    """"L:F" -> (lockstep_iters L, straggler_chunk F), checked as CentroidalConfig does."""
+    from centroidal.batching import check_settings
+
+    try:
+        left, right = text.split(":")
+        value = int(left), float(right)
+        check_settings("--compaction", *value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: want L:F with L >= 0 lockstep "
+                                         f"iterations and F in (0, 1] ({e})")
+    return value
 
 
 def parse() -> argparse.Namespace:
@@ -42,6 +66,9 @@ def parse() -> argparse.Namespace:
     p.add_argument("--plain-vmap", action="store_true",
                    help="also time the batches >= 4096 with plain vmap (lockstep_iters 0: "
                         "the batch runs to its slowest problem), at the first precision")
+    p.add_argument("--compaction", nargs="+", default=[], metavar="L:F", type=_compaction,
+                   help="also time the batches >= 4096 with lockstep_iters L and "
+                        "straggler_chunk F (e.g. 40:0.125), at the first precision")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
@@ -113,6 +140,7 @@ def main() -> None:
                 it = np.asarray(out.iters)
                 rows.append({"device": dev, "gait": name, "batch": b, "warm": warm,
                              "matmul_precision": prec, "lockstep_iters": cfg.lockstep_iters,
+                             "straggler_chunk": cfg.straggler_chunk,
                              "solves_per_s": round(b / t, 1),
                              "latency_ms": round(1e3 * t, 3),
                              "iters_mean": round(float(it.mean()), 2),
@@ -121,9 +149,9 @@ def main() -> None:
                              "compile_s": round(compile_s, 2), "n_devices": n_use})
                 print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
-                      f"{prec}{'' if cfg.lockstep_iters else ' plain vmap'}", flush=True)
+                      f"{prec} {_variant(cfg, b)}", flush=True)
                 if not args.no_write:
-                    write_results("bench_centroidal", rows, complete=False)
+                    write_results("bench_centroidal", rows, complete=False, keys=KEY)
 
     for i, prec in enumerate(precisions):
         with mp.use(prec):
@@ -131,10 +159,21 @@ def main() -> None:
                 bench_gait(name, prec, batches if i == 0 else large)
                 if i == 0 and args.plain_vmap:
                     bench_gait(name, prec, large, lockstep_iters=0)
+                for lock, chunk in (args.compaction if i == 0 else []):
+                    bench_gait(name, prec, large, lockstep_iters=lock, straggler_chunk=chunk)
     if not args.no_write and rows:
-        path = write_results("bench_centroidal", rows)
+        path = write_results("bench_centroidal", rows, keys=KEY)
         print("wrote", path)
         plot(path)
+
+
+def _variant(cfg, batch: int) -> str:
+    """How a batch was solved: "plain vmap" or "lockstep L, chunks F"."""
+    from centroidal import batching
+
+    if batching.plain(cfg.lockstep_iters, cfg.max_iters) or batch < batching.COMPACT_MIN_BATCH:
+        return "plain vmap"
+    return f"lockstep {cfg.lockstep_iters}, chunks {cfg.straggler_chunk:g}"
 
 
 def plot(path) -> None:
@@ -148,17 +187,26 @@ def plot(path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from centroidal.ocp import CentroidalConfig
+
     rows = json.loads(path.read_text())["rows"]
     fig, ax = plt.subplots(figsize=(6, 4))
+    base = CentroidalConfig.lockstep_iters, CentroidalConfig.straggler_chunk
+
     def key(r):  # rows from before mjx_solo.precision ran at the device's default
         return (r["device"], r["gait"], r["warm"], r.get("matmul_precision", "default"),
-                r.get("lockstep_iters", 0))
+                r.get("lockstep_iters", 0), r.get("straggler_chunk", base[1]))
+
+    def how(lock, chunk):
+        if not lock:
+            return ", plain vmap"
+        return "" if (lock, chunk) == base else \
+            f", lockstep {lock} / {chunk:g}"
 
     for k in sorted({key(r) for r in rows}):
         rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])
         ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], "o-",
-                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}"
-                      f"{', plain vmap' if not k[4] else ''}), {k[0]}")
+                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}{how(*k[4:])}), {k[0]}")
     ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
            title="Centroidal ADMM throughput")
     ax.grid(True, which="both", alpha=0.3)

@@ -38,6 +38,10 @@ def parse() -> argparse.Namespace:
     return p.parse_args()
 
 
+# a run leaves this device's rows of other settings (bench_all runs trot, then jump and bound)
+KEY = ("gait", "batch", "ilqr_max_iters", "rollout_s")
+
+
 def main() -> None:
     args = parse()
     import jax
@@ -109,9 +113,9 @@ def main() -> None:
             print(f"{name:>6} {cfg.ilqr.max_iters:>7} {b:>6} {b / t:>10,.0f} {1e3 * t:>10.2f} "
                   f"{rtf:>8.2f} {compile_s:>9.1f} {roll_compile:>15.1f} {failed:>6.2f}", flush=True)
             if not args.no_write:  # after every row: a run cut short keeps what it measured
-                write_results("bench_mpc", rows, complete=False)
+                write_results("bench_mpc", rows, complete=False, keys=KEY)
     if not args.no_write and rows:
-        print("wrote", write_results("bench_mpc", rows))
+        print("wrote", write_results("bench_mpc", rows, keys=KEY))
 
 
 if __name__ == "__main__":

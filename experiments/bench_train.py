@@ -204,7 +204,7 @@ def main(argv=None) -> None:
         print(markdown_table(rows, ["device", "network", "unroll", "processes", "epoch_s",
                                     "steps_per_s", "paper_500_epochs_s", "compile_s"]))
         if not args.no_write:
-            print(f"wrote {_write(rows, dev)}")
+            print(f"wrote {_write(rows)}")
         return
     data = synthetic_dataset(args.samples)
     if args.barrier:  # a child of --processes
@@ -219,40 +219,26 @@ def main(argv=None) -> None:
         for unroll in args.unrolls:
             for k in args.vmapped:
                 r = measure(name, unroll, k, data, args.epochs)
-                rows.append(dict(device=dev, **r, processes=1, xla_flags=flags,
-                                 label=args.label))
+                rows.append(dict(device=dev, **r, xla_flags=flags, label=args.label))
                 print(f"{name} unroll {unroll} x{k}: {r['epoch_s']:.3f} s/epoch, "
                       f"{r['steps_per_s']:.0f} steps/s, compile {r['compile_s']:.1f} s",
                       flush=True)
                 if not args.no_write:  # a run cut short keeps what it measured
-                    _write(rows, dev, complete=False)
+                    _write(rows, complete=False)
     print(markdown_table(rows, ["device", "network", "unroll", "networks", "epoch_s", "steps_per_s",
                        "paper_500_epochs_s", "compile_s", "label"]))
     if not args.no_write and rows:
-        print(f"wrote {_write(rows, dev)}")
+        print(f"wrote {_write(rows)}")
 
 
+# rows of other settings stay (sequential rows have no "processes": one)
 KEY = ("network", "unroll", "networks", "processes", "samples", "xla_flags", "label")
 
 
-def _key(r: dict) -> tuple:
-    return tuple(r.get(k, 1 if k == "processes" else None) for k in KEY)  # older rows: 1
+def _write(rows, complete: bool = True):
+    from experiments.results_io import write_results
 
-
-def _write(rows, dev, complete: bool = True):
-    """Merge: this device's earlier rows of other settings (KEY) are kept; other
-    devices' rows are kept by write_results."""
-    from experiments.results_io import RESULTS, write_results
-
-    old, new = [], {_key(r) for r in rows}
-    path = RESULTS / "bench_train.json"
-    if path.exists():
-        try:
-            old = [r for r in json.loads(path.read_text())["rows"]
-                   if r.get("device") == dev and _key(r) not in new]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            old = []
-    return write_results("bench_train", old + rows, complete=complete)
+    return write_results("bench_train", rows, complete=complete, keys=KEY)
 
 
 if __name__ == "__main__":

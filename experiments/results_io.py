@@ -15,6 +15,10 @@ import tempfile
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+MAX_RUNS = 20  # entries of meta["runs"] kept in a file merged by keys
+# when this process started: a run's entry in meta["runs"] is replaced by its later writes
+_STARTED = (f"{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} "
+            f"pid {os.getpid()}")
 
 
 def device_name() -> str:
@@ -66,30 +70,43 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
                   merge_other_devices: bool = True, complete: bool = True,
-                  **extra_meta) -> Path:
+                  keys: tuple[str, ...] | dict | None = None, **extra_meta) -> Path:
     """Write rows; rows of other devices already in the file are kept (CPU + GPU). The
     devices replaced are this process's and every device the new rows name (a CPU run
     also writes rows labelled "cpu (numpy)": rewriting them must not double them).
+
+    keys: those devices' earlier rows are kept too where their values of `keys` differ
+    from every new row's (a run of some settings leaves the rows of the others); the new
+    rows then carry their run's git_commit, and meta["runs"] keeps every run's entry.
+    A dict of keys gives the value a row without the field has (one written before it).
 
     A benchmark writes after every row with complete=False and once more at its end
     (complete=True): a run cut off by a time limit keeps the rows it measured, and its
     entry in meta["runs"] says "complete": false."""
     path = (out_dir or RESULTS) / f"{name}.json"
     m = meta() | extra_meta | {"complete": complete}
-    kept = []
+    mine = {m["device"]} | {r.get("device") for r in rows}
+    items = list(keys.items() if isinstance(keys, dict) else ((k, None) for k in keys or ()))
+    key = (lambda r: tuple(r.get(k, d) for k, d in items)) if items else None
+    if key:
+        rows = [{**r, "git_commit": r.get("git_commit", m["git_commit"])} for r in rows]
+    kept, runs = [], []
     if merge_other_devices and path.exists():
-        mine = {m["device"]} | {r.get("device") for r in rows}
+        new = {key(r) for r in rows} if key else set()
         try:
             old = json.loads(path.read_text())
-            kept = [r for r in old.get("rows", []) if r.get("device") not in mine]
+            kept = [r for r in old.get("rows", []) if r.get("device") not in mine
+                    or (key and key(r) not in new)]
             runs = [x for x in old.get("meta", {}).get("runs", [])
-                    if x.get("device") != m["device"]]
+                    if key or x.get("device") != m["device"]]
         except (json.JSONDecodeError, AttributeError):
             kept, runs = [], []
-    else:
-        runs = []
-    m["runs"] = runs + [{k: m[k] for k in ("date", "git_commit", "device", "jax",
-                                           "complete")}]
+    entry = {k: m[k] for k in ("date", "git_commit", "device", "jax", "complete")}
+    if key:
+        runs = [x for x in runs if x.get("started") != _STARTED]  # this process's earlier
+        #                                                            (partial) writes
+        entry["started"] = _STARTED
+    m["runs"] = (runs + [entry])[-MAX_RUNS:]
     atomic_write_text(path, json.dumps({"meta": m, "rows": kept + rows}, indent=1) + "\n")
     return path
 

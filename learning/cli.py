@@ -149,20 +149,10 @@ def merge_rows(name: str, rows: list[dict], keys: tuple[str, ...], out_dir=None,
     keep no earlier row of any device, e.g. after a change of the expert)."""
     from experiments import results_io
 
+    out = Path(out_dir) if out_dir else None
     if drop_others:
-        return results_io.write_results(name, rows, Path(out_dir) if out_dir else None,
-                                        merge_other_devices=False)
-    path = Path(out_dir or results_io.RESULTS) / f"{name}.json"
-    dev = results_io.device_name()
-    old = []
-    if path.exists():
-        try:
-            old = json.loads(path.read_text()).get("rows", [])
-        except (json.JSONDecodeError, AttributeError):
-            old = []
-    new = {tuple(r.get(k) for k in keys) for r in rows}
-    kept = [r for r in old if r.get("device") == dev and tuple(r.get(k) for k in keys) not in new]
-    return results_io.write_results(name, kept + rows, Path(out_dir) if out_dir else None)
+        return results_io.write_results(name, rows, out, merge_other_devices=False)
+    return results_io.write_results(name, rows, out, keys=keys)
 
 
 def nominal_points(env, gait: str, path, need_tau: bool = True) -> dict:

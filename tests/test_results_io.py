@@ -33,3 +33,26 @@ def test_rows_written_as_measured_then_complete(tmp_path):
     got = json.loads(path.read_text())
     assert len(got["rows"]) == 2 and len(got["meta"]["runs"]) == 1
     assert got["meta"]["runs"][0]["complete"] is True
+
+
+def test_keys_keep_this_devices_rows_of_other_settings(tmp_path):
+    """keys: a run of some settings (bench_all: trot, then jump) leaves this device's
+    rows of the others, replaces those of its own, and stamps its rows with its commit;
+    a row without a key field counts as the dict's default."""
+    dev, path = device_name(), tmp_path / "bench.json"
+    path.write_text(json.dumps({"meta": {"runs": [{"device": dev, "started": "old"}]},
+                                "rows": [dict(device=dev, gait="trot", batch=1, v=1),
+                                         dict(device=dev, gait="jump", batch=1, v=2),
+                                         dict(device="other", gait="trot", batch=1, v=3)]}))
+    keys = dict(gait=None, batch=None, chunk=0.5)
+    write_results("bench", [dict(device=dev, gait="trot", batch=1, chunk=0.5, v=4)], tmp_path,
+                  complete=False, keys=keys)
+    write_results("bench", [dict(device=dev, gait="trot", batch=1, chunk=0.5, v=5),
+                            dict(device=dev, gait="trot", batch=1, chunk=0.25, v=6)],
+                  tmp_path, keys=keys)
+    got = json.loads(path.read_text())
+    assert sorted(r["v"] for r in got["rows"]) == [2, 3, 5, 6]
+    assert all("git_commit" in r for r in got["rows"] if r["v"] in (5, 6))
+    # the earlier run's entry stays, this process's partial write is replaced by its last
+    assert [x.get("started") for x in got["meta"]["runs"]][0] == "old"
+    assert len(got["meta"]["runs"]) == 2 and got["meta"]["runs"][1]["complete"] is True
