@@ -57,9 +57,11 @@ STEPS: dict[str, Step] = {
     "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 420,
                 gpu=("--batches", "1", "4096")),
     "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 300),
-    "train_vmap": Step("experiments.bench_train", ["--networks", "policy_pd", "--unrolls", "1",
-                                                   "--vmapped", "1", "5", "--epochs", "2"],
-                       120, cpu=CPU_TRAIN),
+    # networks vmapped together (seeds; or the three policies of a gait, whose widest
+    # output is the structured one's 36), against "train"'s one at a time
+    "train_vmap": Step("experiments.bench_train", ["--networks", "policy_structured",
+                                                   "--unrolls", "8", "--vmapped", "3", "5",
+                                                   "--epochs", "2"], 120, cpu=CPU_TRAIN),
     # the epoch's minibatch loop as one CUDA graph (XLA command buffers for while loops)
     "train_graphs": Step("experiments.bench_train", [
         "--networks", "policy_pd", "estimator", "end_to_end", "--unrolls", "8", "--epochs",
