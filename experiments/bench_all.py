@@ -50,8 +50,9 @@ STEPS: dict[str, Step] = {
     "train_procs": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls",
                                                     "8", "--processes", "5", "--epochs", "10"],
                         240, cpu=CPU_TRAIN),
-    "train": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "--unrolls", "8",
-                                              "--vmapped", "1", "--epochs", "2"], 200,
+    "train": Step("experiments.bench_train", ["--networks", *ALL_NETWORKS, "policies_group",
+                                              "--unrolls", "8",
+                                              "--vmapped", "1", "--epochs", "2"], 240,
                   cpu=CPU_TRAIN),
     # H200 (2026-12-20): batch 1 and 4096 compile 106 s and 154 s (replan + rollout)
     "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 420,

@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -45,10 +46,14 @@ NETWORKS = {"policy_torque": ("policy", "torque"), "policy_structured": ("policy
             "end_to_end": ("end_to_end", "pd")}
 
 
+# the torque, structured and PD policies as one vmapped group (learning.train_group)
+GROUP, GROUP_SPACES = "policies_group", ("torque", "structured", "pd")
+
+
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--networks", nargs="+", default=["policy_pd", "estimator", "end_to_end"],
-                   choices=list(NETWORKS))
+                   choices=[*NETWORKS, GROUP])
     p.add_argument("--unrolls", type=int, nargs="+", default=[1, 8])
     p.add_argument("--vmapped", type=int, nargs="+", default=[1],
                    help="networks (seeds) trained together by vmap")
@@ -80,25 +85,36 @@ BARRIER_TIMEOUT_S = 900.0
 
 def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int,
             barrier: tuple[Path, int] | None = None) -> dict:
-    """1 + `epochs` epochs of learning.train.train_many, timed by its own per-epoch wall
-    times (curves["epoch_s"]; the first includes the compile). barrier (directory,
-    wave size): after the compiling epoch, wait until the wave's processes have all
-    compiled (a file each in the directory), then time `epochs` more in a second call
-    (train_many's compiled functions are cached per configuration)."""
+    """1 + `epochs` epochs of learning.train.train_many (GROUP: learning.train_group of
+    the three policies), timed by its own per-epoch wall times (curves["epoch_s"]; the
+    first includes the compile). barrier (directory, wave size): after the compiling
+    epoch, wait until the wave's processes have all compiled (a file each in the
+    directory), then time `epochs` more in a second call (the compiled functions are
+    cached per configuration)."""
     from learning import train as T
+    from learning.train_group import train_group
 
-    network, space = NETWORKS[name]
-    cfg = T.TrainConfig(network=network, action_space=space, unroll=unroll, epochs=1 + epochs)
+    spaces = GROUP_SPACES if name == GROUP else (NETWORKS[name][1],)
+    network = "policy" if name == GROUP else NETWORKS[name][0]
+    cfgs = [T.TrainConfig(network=network, action_space=sp, unroll=unroll) for sp in spaces]
     seeds = tuple(range(vmapped))
+    if name == GROUP and vmapped != 1:
+        raise ValueError(f"{GROUP} trains one seed of each policy: --vmapped 1")
+
+    def fit(n_epochs):
+        """The curves of n_epochs epochs from scratch."""
+        cs = [replace(c, epochs=n_epochs) for c in cfgs]
+        if name == GROUP:
+            return train_group(cs, data, verbose=False)[0].curves
+        return T.train_many(cs[0], data, seeds, verbose=False).curves
+
     extra = {}
     if barrier is None:
-        res = T.train_many(cfg, data, seeds, verbose=False)
-        compile_s, times = res.curves["epoch_s"][0], res.curves["epoch_s"][1:]
+        curves = fit(1 + epochs)
+        compile_s, times = curves["epoch_s"][0], curves["epoch_s"][1:]
     else:
         folder, wave = barrier
-        first = T.train_many(T.TrainConfig(**{**cfg.to_json(), "epochs": 1}), data, seeds,
-                             verbose=False)
-        compile_s = first.curves["epoch_s"][0]
+        compile_s = fit(1)["epoch_s"][0]
         (folder / f"ready-{name}").touch()
         deadline = time.monotonic() + BARRIER_TIMEOUT_S
         while len(list(folder.glob("ready-*"))) < wave:
@@ -107,10 +123,10 @@ def measure(name: str, unroll: int, vmapped: int, data: dict, epochs: int,
                                    f"compile within {BARRIER_TIMEOUT_S:.0f} s")
             time.sleep(0.05)
         t_start = time.time()
-        res = T.train_many(T.TrainConfig(**{**cfg.to_json(), "epochs": epochs}), data, seeds,
-                           verbose=False)
-        times = res.curves["epoch_s"]
+        times = fit(epochs)["epoch_s"]
         extra = dict(t_start=t_start, t_end=time.time())
+    cfg = cfgs[0]
+    vmapped = len(spaces) * vmapped  # networks trained together
     epoch_s = statistics.median(times)
     k, t = data["state"].shape[:2]
     train_idx, _ = T.split_rollouts(k, cfg.test_fraction, cfg.split_seed)

@@ -176,6 +176,10 @@ def parse(argv=None) -> argparse.Namespace:
                    help="override the training epochs: N for every gait, GAIT=N for one")
     p.add_argument("--train-procs", type=int, default=1,
                    help="train this many networks side by side in processes (a GPU: 5)")
+    p.add_argument("--group-policies", action="store_true",
+                   help="train the torque, structured and PD policies of a gait as one "
+                        "vmapped group (learning.train_group: the same updates up to float "
+                        "rounding, about one policy's time for three on a GPU)")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
     p.add_argument("--input-noise", nargs="+", default=["0.0"], metavar="[GAIT=]X",
@@ -242,6 +246,10 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
+        self.group_policies = bool(args.group_policies)
+        if self.group_policies and self.train_procs > 1:
+            raise ValueError("--group-policies trains the policies in this process: leave "
+                             "--train-procs at 1")
         self._input_noise = per_gait(args.input_noise, "--input-noise", _noise, 0.0)
         self._vector_floor = per_gait(args.vector_floor, "--vector-floor", _floor, 0.0)
         self.n_hist, self.hist_pool = int(args.n_hist), int(args.hist_pool)
@@ -355,14 +363,27 @@ def stage_train(run: Run, gait: str) -> dict:
     t_stage = time.perf_counter()
     if run.train_procs > 1:
         _train_in_processes(run, gait, data_dir, nets)
+
+    def config(network, space):
+        return train.TrainConfig(network=network, action_space=space, epochs=epochs,
+                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
+                                 input_noise=run.noise(network, gait),
+                                 vector_floor=run.vector_floor(network, gait),
+                                 lr_schedule=run.lr_schedule(gait), precise_bn=run.precise_bn,
+                                 **run.history(network))
+
+    grouped = [(name, space) for name, network, space in NETWORKS
+               if network == "policy"] if run.group_policies else []
+    if grouped:  # the loop below then finds them trained
+        from learning.train_group import train_group
+
+        log(f"{gait}: train {', '.join(n for n, _ in grouped)} as one group ({epochs} "
+            f"epochs, batch {s.batch_size})")
+        train_group([config("policy", sp) for _, sp in grouped], arrays,
+                    [nets / n for n, _ in grouped], log_every=max(1, epochs // 10))
     out, times = {}, []
     for name, network, space in NETWORKS:
-        cfg = train.TrainConfig(network=network, action_space=space, epochs=epochs,
-                                batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
-                                input_noise=run.noise(network, gait),
-                                vector_floor=run.vector_floor(network, gait),
-                                lr_schedule=run.lr_schedule(gait), precise_bn=run.precise_bn,
-                                **run.history(network))
+        cfg = config(network, space)
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -374,7 +395,8 @@ def stage_train(run: Run, gait: str) -> dict:
         ep = res.curves.get("epoch_s", [])
         complete = len(ep) == len(res.curves["epoch"]) and len(ep) > 0
         dt = float(sum(ep)) if complete else wall
-        times.append(dt)
+        # a group's epochs are one time shared by its members: counted once
+        times.append(0.0 if name in dict(grouped) and name != grouped[0][0] else dt)
         out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
                          init_test_loss=res.curves["init_test_loss"], wall_this_call=wall,
                          time_complete=complete)
@@ -383,6 +405,7 @@ def stage_train(run: Run, gait: str) -> dict:
     total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
+                group_policies=[n for n, _ in grouped],
                 **run.training(gait), wall_this_call=time.perf_counter() - t_stage)
 
 

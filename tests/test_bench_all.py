@@ -39,7 +39,7 @@ def test_the_budget_cuts_limits_and_skips_what_does_not_fit(tmp_path):
 
 def test_options(capsys):
     a = B.parse(["--steps", "mpc", "train", "--timeout", "mpc=30", "--budget-s", "100"])
-    assert a.steps == ["mpc", "train"] and a.limits["mpc"] == 30 and a.limits["train"] == 200
+    assert a.steps == ["mpc", "train"] and a.limits["mpc"] == 30 and a.limits["train"] == 240
     for bad, msg in ((["--timeout", "mpc"], "STEP=SECONDS"), (["--timeout", "hop=3"], "STEP"),
                      (["--timeout", "mpc=soon"], "not a number"),
                      (["--timeout", "mpc=0"], "positive"), (["--budget-s", "0"], "positive"),

@@ -253,3 +253,9 @@ def test_results_hold_each_episode_of_an_evaluation_marker(tmp_path):
     assert got == eps
     rates = json.loads((tmp_path / "r" / "eval_success.json").read_text())["rows"]
     assert sorted(r["gait"] for r in rates) == ["bound", "trot"]
+
+
+def test_group_policies_is_an_in_process_option():
+    assert reproduce.Run(reproduce.parse(["--quick", "--group-policies"])).group_policies
+    with pytest.raises(ValueError, match="leave --train-procs at 1"):
+        reproduce.Run(reproduce.parse(["--quick", "--group-policies", "--train-procs", "2"]))
