@@ -193,9 +193,8 @@ def plot(path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     base = CentroidalConfig.lockstep_iters, CentroidalConfig.straggler_chunk
 
-    def key(r):  # rows from before mjx_solo.precision ran at the device's default
-        return (r["device"], r["gait"], r["warm"], r.get("matmul_precision", "default"),
-                r.get("lockstep_iters", 0), r.get("straggler_chunk", base[1]))
+    def key(r):  # a row from before a field: KEY's value for it
+        return (r["device"], *(r.get(k, d) for k, d in KEY.items() if k != "batch"))
 
     def how(lock, chunk):
         if not lock:
