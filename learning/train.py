@@ -339,28 +339,26 @@ class TrainState(struct.PyTreeNode):
     opt_state: optax.OptState
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(static: TrainConfig):
-    """Jitted (init, test_loss, epoch) for one static configuration (seeds and epochs
-    reset, so another seed or length reuses the compiled functions)."""
-    net, d_in, _ = static.network_module()
+def epoch_functions(static: TrainConfig, net):
+    """(test_loss, epoch) of one network `net` (a flax module) under the static
+    configuration, unjitted and unbatched, on explicit arrays: inputs x, targets y,
+    the test split's row mask `rows` (chunks, C) and a column mask `cols` (d_out,) of
+    the targets that count (all ones for one network; learning.train_group pads the
+    outputs of several networks to one width and masks the padding). The L1 losses are
+    means over the counted entries."""
     tx = optax.adam(static.lr)
 
-    def init(seed):
-        v = networks.init_variables(net, d_in, jax.random.split(jax.random.PRNGKey(seed))[0])
-        return TrainState(v["params"], v["batch_stats"], tx.init(v["params"]))
-
-    def test_loss(state, data):
+    def test_loss(state, x_test, y_test, rows, cols):
         def chunk(xym):
             x, y, m = xym
             pred = net.apply({"params": state.params, "batch_stats": state.batch_stats}, x)
-            return jnp.sum(jnp.abs(pred - y) * m[:, None])
-        total = jax.lax.map(chunk, (data.x_test, data.y_test, data.mask)).sum()
-        return total / (data.mask.sum() * data.y_test.shape[-1])
+            return jnp.sum(jnp.abs(pred - y) * m[:, None] * cols)
+        total = jax.lax.map(chunk, (x_test, y_test, rows)).sum()
+        return total / (rows.sum() * cols.sum())
 
-    def step(data, scale, state, idx_key):
+    def step(x_train, y_train, cols, scale, state, idx_key):
         idx, key = idx_key
-        x = data.x_train[idx]
+        x = x_train[idx]
         if static.input_noise > 0:
             noise = static.input_noise * jax.random.normal(key, x.shape, x.dtype)
             x = x + noise.at[:, -static.phase_dim:].set(0.0)  # the phase is exact
@@ -368,24 +366,57 @@ def _compiled(static: TrainConfig):
         def loss_fn(params):
             pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
                                   x, train=True, mutable=["batch_stats"])
-            return jnp.mean(jnp.abs(pred - data.y_train[idx])), upd["batch_stats"]
+            err = jnp.abs(pred - y_train[idx]) * cols
+            return jnp.sum(err) / (idx.shape[0] * cols.sum()), upd["batch_stats"]
         (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         # Adam's step is linear in its rate: scaling it is Adam at lr * scale (1: as is)
         updates = jax.tree.map(lambda u: u * scale, updates)
         return TrainState(optax.apply_updates(state.params, updates), bs, opt_state), loss
 
-    def epoch(state, seed, epoch_index, scale, data):
+    def epoch(state, seed, epoch_index, scale, x_train, y_train, cols, x_test, y_test, rows):
         key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
-        n, b = data.x_train.shape[0], static.batch_size
+        n, b = x_train.shape[0], static.batch_size
         batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
         keys = jax.random.split(jax.random.fold_in(key, 1), n // b)  # input noise only
-        state, losses = jax.lax.scan(functools.partial(step, data, scale), state,
-                                     (batches, keys), unroll=static.unroll)
-        return state, losses.mean(), test_loss(state, data)
+        state, losses = jax.lax.scan(functools.partial(step, x_train, y_train, cols, scale),
+                                     state, (batches, keys), unroll=static.unroll)
+        return state, losses.mean(), test_loss(state, x_test, y_test, rows, cols)
+
+    return test_loss, epoch
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(static: TrainConfig):
+    """Jitted (init, test_loss, epoch) for one static configuration, vmapped over seeds
+    (seeds and epochs reset, so another seed or length reuses the compiled functions)."""
+    net, d_in, d_out = static.network_module()
+    tx = optax.adam(static.lr)
+    tl, ep = epoch_functions(static, net)
+    cols = jnp.ones(d_out, jnp.float32)
+
+    def init(seed):
+        v = networks.init_variables(net, d_in, jax.random.split(jax.random.PRNGKey(seed))[0])
+        return TrainState(v["params"], v["batch_stats"], tx.init(v["params"]))
+
+    def test_loss(state, data):
+        return tl(state, data.x_test, data.y_test, data.mask, cols)
+
+    def epoch(state, seed, epoch_index, scale, data):
+        return ep(state, seed, epoch_index, scale, data.x_train, data.y_train, cols,
+                  data.x_test, data.y_test, data.mask)
 
     return (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(test_loss, in_axes=(0, None))),
             jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None, None))))
+
+
+def progress_speed(done: int, t0: float, t_start: float, remaining: int) -> str:
+    """The rate and ETA part of a training progress line: epochs counted from the end
+    of the first (t0), which compiles (t_start: when it began)."""
+    if done <= 1:
+        return f"first epoch {t0 - t_start:.1f} s with compile"
+    rate = (done - 1) / max(time.perf_counter() - t0, 1e-9)
+    return f"{rate:.3g} epoch/s ETA {tqdm.format_interval(remaining / rate)}"
 
 
 def _static(config: TrainConfig) -> TrainConfig:
@@ -607,12 +638,7 @@ def train_many(config: TrainConfig, arrays: dict, seeds=None, out_dir=None,
             t0 = time.perf_counter()
         done = e + 1 - start
         if verbose and (done % log_every == 0 or e + 1 == end):
-            if done > 1:
-                rate = (done - 1) / max(time.perf_counter() - t0, 1e-9)
-                speed = (f"{rate:.3g} epoch/s ETA "
-                         f"{tqdm.format_interval((config.epochs - e - 1) / rate)}")
-            else:
-                speed = f"first epoch {t0 - t_start:.1f} s with compile"
+            speed = progress_speed(done, t0, t_start, config.epochs - e - 1)
             tqdm.write(f"epoch {e + 1}/{config.epochs} train {np.mean(tr):.4f} test "
                        f"{np.mean(te):.4f} (mean of {len(seeds)} seeds) {speed}")
         precise = None

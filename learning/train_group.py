@@ -25,7 +25,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from tqdm import tqdm
 
 from learning import networks
@@ -72,49 +71,13 @@ def _cut_out(tree, width: int):
 
 @functools.lru_cache(maxsize=8)
 def _compiled(static: T.TrainConfig, width: int):
-    """Jitted (test_loss, epoch) of the padded policy, vmapped over the members (their
-    state, targets and column masks; the inputs shared)."""
-    net = networks.MLP(tuple(static.policy_hidden), width)
-    tx = optax.adam(static.lr)
-
-    def test_loss(state, y_test, cols, x_test, rows):
-        def chunk(xym):
-            x, y, m = xym
-            pred = net.apply({"params": state.params, "batch_stats": state.batch_stats}, x)
-            return jnp.sum(jnp.abs(pred - y) * m[:, None] * cols)
-        total = jax.lax.map(chunk, (x_test, y_test, rows)).sum()
-        return total / (rows.sum() * cols.sum())
-
-    def step(x_train, y_train, cols, scale, state, idx_key):
-        idx, key = idx_key
-        x = x_train[idx]
-        if static.input_noise > 0:
-            noise = static.input_noise * jax.random.normal(key, x.shape, x.dtype)
-            x = x + noise.at[:, -static.phase_dim:].set(0.0)
-
-        def loss_fn(params):
-            pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
-                                  x, train=True, mutable=["batch_stats"])
-            err = jnp.abs(pred - y_train[idx]) * cols
-            return jnp.sum(err) / (idx.shape[0] * cols.sum()), upd["batch_stats"]
-        (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        updates = jax.tree.map(lambda u: u * scale, updates)
-        return T.TrainState(optax.apply_updates(state.params, updates), bs, opt_state), loss
-
-    def epoch(state, y_train, cols, y_test, seed, epoch_index, scale, x_train, x_test, rows):
-        # the shuffle and noise keys of learning.train's epoch for this seed
-        key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
-        n, b = x_train.shape[0], static.batch_size
-        batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
-        keys = jax.random.split(jax.random.fold_in(key, 1), n // b)
-        state, losses = jax.lax.scan(functools.partial(step, x_train, y_train, cols, scale),
-                                     state, (batches, keys), unroll=static.unroll)
-        return state, losses.mean(), test_loss(state, y_test, cols, x_test, rows)
-
-    members = (0, 0, 0, 0, None, None, None, None, None, None)
-    return (jax.jit(jax.vmap(test_loss, in_axes=(0, 0, 0, None, None))),
-            jax.jit(jax.vmap(epoch, in_axes=members)))
+    """Jitted (test_loss, epoch) of learning.train's epoch functions for the padded
+    policy, vmapped over the members (their state, targets and column masks; the
+    inputs, seed and shuffle shared)."""
+    tl, ep = T.epoch_functions(static, networks.MLP(tuple(static.policy_hidden), width))
+    members = (0, None, None, None, None, 0, 0, None, 0, None)
+    return (jax.jit(jax.vmap(tl, in_axes=(0, None, 0, None, 0))),
+            jax.jit(jax.vmap(ep, in_axes=members)))
 
 
 def train_group(configs, arrays: dict, out_dirs=None, stop_after: int | None = None,
@@ -177,7 +140,7 @@ def train_group(configs, arrays: dict, out_dirs=None, stop_after: int | None = N
                                                          "out": out_n.to_json()})
             mngrs.append(T._manager(d))
     if "init_test_loss" not in curves[0]:
-        init_te = np.asarray(test_fn(state, y_test, cols, x_test, rows))
+        init_te = np.asarray(test_fn(state, x_test, y_test, rows, cols))
         for cv, v in zip(curves, init_te):
             cv["init_test_loss"] = [float(v)]
     end = cfg0.epochs if stop_after is None else min(cfg0.epochs, start + stop_after)
@@ -192,8 +155,8 @@ def train_group(configs, arrays: dict, out_dirs=None, stop_after: int | None = N
     for e in range(start, end):
         t_e = time.perf_counter()
         scale = jnp.float32(T.lr_scale(cfg0.lr_schedule, e, cfg0.epochs))
-        state, tr, te = epoch_fn(state, y_train, cols, y_test, seeds_arr[0], e, scale, x_train,
-                                 x_test, rows)
+        state, tr, te = epoch_fn(state, seeds_arr[0], e, scale, x_train, y_train, cols,
+                                 x_test, y_test, rows)
         tr, te = np.asarray(tr), np.asarray(te)  # waits for the epoch
         dt = round(time.perf_counter() - t_e, 4)
         for m, cv in enumerate(curves):
@@ -205,10 +168,7 @@ def train_group(configs, arrays: dict, out_dirs=None, stop_after: int | None = N
             t0 = time.perf_counter()
         done = e + 1 - start
         if verbose and (done % log_every == 0 or e + 1 == end):
-            rate = (done - 1) / max(time.perf_counter() - t0, 1e-9) if done > 1 else 0.0
-            speed = (f"{rate:.3g} epoch/s ETA "
-                     f"{tqdm.format_interval((cfg0.epochs - e - 1) / rate)}" if rate
-                     else f"first epoch {t0 - t_start:.1f} s with compile")
+            speed = T.progress_speed(done, t0, t_start, cfg0.epochs - e - 1)
             losses = " ".join(f"{n} {v:.4f}" for n, v in zip(members, te))
             tqdm.write(f"epoch {e + 1}/{cfg0.epochs} test {losses} (policies together) "
                        f"{speed}")
