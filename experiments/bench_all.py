@@ -57,7 +57,9 @@ STEPS: dict[str, Step] = {
     # H200 (2026-12-20): batch 1 and 4096 compile 106 s and 154 s (replan + rollout)
     "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 420,
                 gpu=("--batches", "1", "4096")),
-    "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 300),
+    # one batch (the script's GPU default compiles two: 1024 and 4096)
+    "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 300,
+                    gpu=("--batches", "4096")),
     # networks vmapped together (seeds; or the three policies of a gait, whose widest
     # output is the structured one's 36), against "train"'s one at a time
     "train_vmap": Step("experiments.bench_train", ["--networks", "policy_structured",

@@ -6,6 +6,7 @@ the expert rollout compiles once per module and is shared through the fixture.""
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -130,10 +131,13 @@ def test_dagger_applies_the_mixed_torque_and_records_the_experts(env):
     qj, vj = d["q"][:, 7:], d["v"][:, 6:]
     tau3 = np.clip(d["tau_ff"] + g.kp * (d["q_des"] - qj) + g.kd * (d["v_des"] - vj), -lim, lim)
     np.testing.assert_allclose(tau3, d["tau"], atol=1e-5)
-    step = jax.jit(env.step)
-    s0 = env.reset(jax.random.PRNGKey(0), q=d["q"][0], v=d["v"][0])
-    half = np.asarray(step(s0, 0.5 * d["tau"][0]).data.qvel)
-    full = np.asarray(step(s0, d["tau"][0]).data.qvel)
+
+    @jax.jit  # one graph for the reset and both steps (an eager reset takes as long)
+    def next_v(scale):
+        s0 = env.reset(jax.random.PRNGKey(0), q=d["q"][0], v=d["v"][0])
+        return env.step(s0, scale * d["tau"][0]).data.qvel
+
+    half, full = np.asarray(jax.vmap(next_v)(jnp.array([0.5, 1.0])))
     np.testing.assert_allclose(half, d["v"][1], atol=1e-4)
     assert np.abs(full - d["v"][1]).max() > 10 * np.abs(half - d["v"][1]).max()
     man = cfg.to_json()
