@@ -54,9 +54,10 @@ STEPS: dict[str, Step] = {
                                               "--unrolls", "8",
                                               "--vmapped", "1", "--epochs", "2"], 240,
                   cpu=CPU_TRAIN),
-    # H200 (2026-12-20): batch 1 and 4096 compile 106 s and 154 s (replan + rollout)
+    # H200 (2026-12-20): batch 1 and 4096 compile 106 s and 154 s (replan + rollout);
+    # the target's batch first, so a cut-short step keeps its row
     "mpc": Step("experiments.bench_mpc", ["--gaits", "trot"], 420,
-                gpu=("--batches", "1", "4096")),
+                gpu=("--batches", "4096", "1")),
     # one batch (the script's GPU default compiles two: 1024 and 4096)
     "collect": Step("experiments.bench_collect", ["--gaits", "trot"], 300,
                     gpu=("--batches", "4096")),
