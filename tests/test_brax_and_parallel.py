@@ -30,10 +30,14 @@ def test_brax_bad_config():
         SoloBraxEnv(BraxConfig(action_mode="velocity"))
 
 
-def test_sharded_equals_single_device(env):
+@pytest.fixture(scope="module")
+def states(env):
+    """Four sampled resets (one compiled reset for both sharding tests)."""
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 4))
+
+
+def test_sharded_equals_single_device(env, states):
     assert jax.local_device_count() == 2, "tests run with two CPU devices (conftest)"
-    keys = jax.random.split(jax.random.PRNGKey(5), 4)
-    states = jax.jit(jax.vmap(env.reset))(keys)
     fn = jax.vmap(lambda s: rollout(env, s, pd_hold(env), 50)[0].data.qpos)
     jfn = jax.jit(fn)
     mesh = parallel.batch_mesh()
@@ -50,7 +54,7 @@ def test_sharded_equals_single_device(env):
         parallel.check_divisible(3, mesh)
 
 
-def test_sharded_state_carry_does_not_recompile(env):
+def test_sharded_state_carry_does_not_recompile(env, states):
     traces = []
 
     def step(s):
@@ -59,8 +63,7 @@ def test_sharded_state_carry_does_not_recompile(env):
 
     mesh = parallel.batch_mesh()
     fn = parallel.sharded(jax.vmap(step), mesh)
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    s = parallel.shard_batch(jax.jit(jax.vmap(env.reset))(keys), mesh)
+    s = parallel.shard_batch(states, mesh)
     for _ in range(3):
         s = fn(s)
     assert len(traces) == 1
