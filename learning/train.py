@@ -339,6 +339,11 @@ class TrainState(struct.PyTreeNode):
     opt_state: optax.OptState
 
 
+def optimizer(static: TrainConfig) -> optax.GradientTransformation:
+    """The optimizer of training (one definition for the initial state and the steps)."""
+    return optax.adam(static.lr)
+
+
 def epoch_functions(static: TrainConfig, net):
     """(test_loss, epoch) of one network `net` (a flax module) under the static
     configuration, unjitted and unbatched, on explicit arrays: inputs x, targets y,
@@ -346,7 +351,7 @@ def epoch_functions(static: TrainConfig, net):
     the targets that count (all ones for one network; learning.train_group pads the
     outputs of several networks to one width and masks the padding). The L1 losses are
     means over the counted entries."""
-    tx = optax.adam(static.lr)
+    tx = optimizer(static)
 
     def test_loss(state, x_test, y_test, rows, cols):
         def chunk(xym):
@@ -391,7 +396,7 @@ def _compiled(static: TrainConfig):
     """Jitted (init, test_loss, epoch) for one static configuration, vmapped over seeds
     (seeds and epochs reset, so another seed or length reuses the compiled functions)."""
     net, d_in, d_out = static.network_module()
-    tx = optax.adam(static.lr)
+    tx = optimizer(static)
     tl, ep = epoch_functions(static, net)
     cols = jnp.ones(d_out, jnp.float32)
 
