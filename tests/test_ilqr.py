@@ -95,18 +95,29 @@ def test_cost_never_increases_and_reaches_the_goal(attitude):
     np.testing.assert_allclose(x, sol.x, atol=1e-5)
 
 
+# The two comparisons below of differently compiled programs (vmapped against one by
+# one, compacted against plain vmap) run in float64. In float32 their round-off differs
+# enough to move the stopping test (relative decrease 1e-6) by one iteration and the
+# controls by 2.5e-4 relative, depending on XLA's CPU optimisation level (levels 1 and 2:
+# 20 against 21 iterations; 0 and 3: equal): what is compared is the batching, not the
+# compiler's luck.
+
+
 def test_batched_equals_looped_and_no_recompile(attitude):
     prob, cfg, solve = attitude
     rng = np.random.default_rng(1)
-    x0 = jnp.stack([_start(rng) for _ in range(3)])
-    vsolve = jax.jit(jax.vmap(lambda x: ilqr.solve(prob, cfg, None, x, jnp.zeros((T, 3)))))
-    out = vsolve(x0)
-    for i in range(3):
-        one = solve(x0[i])
-        assert int(one.iters) == int(out.iters[i])
-        np.testing.assert_allclose(out.u[i], one.u, atol=1e-4)
-    vsolve(x0 + 0.0)
-    assert vsolve._cache_size() == 1
+    with jax.enable_x64(True):
+        x0 = jnp.stack([_start(rng) for _ in range(3)])
+        vsolve = jax.jit(jax.vmap(lambda x: ilqr.solve(prob, cfg, None, x,
+                                                        jnp.zeros((T, 3)))))
+        out = vsolve(x0)
+        assert out.u.dtype == jnp.float64
+        for i in range(3):
+            one = solve(x0[i])
+            assert int(one.iters) == int(out.iters[i])
+            np.testing.assert_allclose(out.u[i], one.u, atol=1e-4)
+        vsolve(x0 + 0.0)
+        assert vsolve._cache_size() == 1
 
 
 def test_straggler_compaction_gives_the_plain_vmap_solutions(attitude):
@@ -124,7 +135,12 @@ def test_straggler_compaction_gives_the_plain_vmap_solutions(attitude):
         w = (0.3 + 2.9 * i / n) * axis / np.linalg.norm(axis)
         return jnp.concatenate([K.quat_exp(jnp.asarray(w)), jnp.asarray(rng.normal(size=3) * 3.0)])
 
-    x0 = jnp.stack([start(i) for i in range(n)])
+    with jax.enable_x64(True):
+        _compaction_equals_plain_vmap(prob, solve, n, jnp.stack([start(i) for i in range(n)]))
+
+
+def _compaction_equals_plain_vmap(prob, solve, n, x0):
+    assert x0.dtype == jnp.float64
 
     def vsolve(c):
         return jax.jit(jax.vmap(lambda x: ilqr.solve(prob, c, None, x, jnp.zeros((T, 3)))))(x0)
