@@ -1,0 +1,139 @@
+"""Centroidal ADMM warm starts on steady replans: which part of the shifted solution helps.
+
+    python -m experiments.warm_start_variants            # trot and jump, ~1 min on a CPU
+
+The issue asks a warm start to halve the ADMM iterations of a steady trot replan; the
+library's shifted warm start (centroidal.admm.warm_start) gives 0.89x there and 0.45x on
+jump. This script replans as tests/test_admm.py does (scenarios.follow_plans: the robot
+follows each plan exactly, 0.05 s apart, jump at the public stance 0.4) and starts each
+replan of 4..9 from one of:
+
+  shifted      the library's warm start (states, forces and multipliers shifted)
+  zero_duals   the shifted states and forces, multipliers (P, U) zero
+  adjoint_tail the shifted start with the last K intervals' dynamics multipliers
+               recomputed by the adjoint recursion from its own (x, f)
+  adjoint_all  every dynamics multiplier so recomputed (exact at an optimum)
+  cold         the cold start (reference, gravity shared by the stance feet)
+
+and prints the mean iterations to the library's stopping rule. It also gives, per
+replan, the largest distance (max over intervals of the per-interval norm) of the
+shifted and of zero multipliers from those of a solution of the same problem converged 100x
+tighter (tolerances 1e-5 and 1e-4). Rows go to experiments/results/warm_start_variants.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+SPEED = {"trot": 0.5, "jump": 0.3, "bound": 0.3}
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--gaits", nargs="+", default=["trot", "jump"], choices=list(SPEED))
+    p.add_argument("--replans", type=int, default=10, help="replans; the first 4 are left out")
+    p.add_argument("--no-write", action="store_true")
+    return p.parse_args(argv)
+
+
+def adjoint_duals(problem, cfg, x, f, U):
+    """Scaled dynamics duals P (N, 9) at penalty factor 1 that make (x, f) stationary in
+    x: Lambda_{N-1} = -g_N, Lambda_{j-1} = A_j^T Lambda_j - g_j, with g_j the gradient of
+    the state cost and the box term at knot j (the x-step's optimality conditions with
+    zero defects)."""
+    import jax
+    import jax.numpy as jnp
+
+    from centroidal import admm, ocp
+
+    rv = admm._rho_rows(cfg, 1.0)
+    A, _ = admm._linear_dynamics(problem, f)
+    q = ocp.state_weights(cfg, problem.dt.shape[0])
+    g = 2.0 * q * (x - problem.x_ref) + rv[0] * jnp.pad(U, ((0, 0), (0, 6)))
+
+    def back(lam, k_in):
+        A_j, g_j = k_in
+        lam = A_j.T @ lam - g_j
+        return lam, lam
+
+    _, lams = jax.lax.scan(back, -g[-1], (A[1:], g[1:-1]), reverse=True)
+    return jnp.concatenate([lams, -g[-1][None]], 0) / rv
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    from dataclasses import replace
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import admm, ocp, scenarios
+    from centroidal.gaits import get_gait
+    from experiments.results_io import device_name, write_results
+
+    def start(variant, problem, cfg, prev):
+        if prev is None or variant == "cold":
+            return None
+        w = admm.warm_start(problem, prev)
+        if variant == "zero_duals":
+            return w.replace(P=jnp.zeros_like(w.P), U=jnp.zeros_like(w.U))
+        if variant.startswith("adjoint"):
+            p_adj = adjoint_duals(problem, cfg, w.x, w.f, w.U)
+            k = problem.dt.shape[0] if variant == "adjoint_all" else int(variant.split("_")[-1])
+            tail = (jnp.arange(problem.dt.shape[0]) >= problem.dt.shape[0] - k)[:, None]
+            return w.replace(P=jnp.where(tail, p_adj, w.P))
+        return w
+
+    variants = ["shifted", "zero_duals", "adjoint_tail_1", "adjoint_tail_2", "adjoint_all",
+                "cold"]
+    rows = []
+    print(f"{'gait':>5} {'start':>15} {'iterations (replans 4..)':>32} {'mean':>6} {'x cold':>6}")
+    for name in args.gaits:
+        gait = get_gait(name, **({"stance": 0.4} if name == "jump" else {}))
+        cfg = ocp.default_config(name)
+        tight = replace(cfg, tol_primal=1e-5, tol_dual=1e-4, max_iters=2000)
+        solve = jax.jit(lambda p, init, c=cfg: admm.solve(p, c, init))
+        solve_tight = jax.jit(lambda p, init, c=tight: admm.solve(p, c, init))
+        # one sequence of problems (the library's warm-started replans), every start on it
+        probs, sols = scenarios.follow_plans(gait, cfg, [SPEED[name], 0.0, 0.0], args.replans,
+                                             lambda p, prev: solve(p, None if prev is None
+                                                                   else admm.warm_start(p, prev)))
+        iters = {}
+        t0 = time.perf_counter()
+        for v in variants:
+            iters[v] = [int(solve(p, start(v, p, cfg, prev)).iters)
+                        for p, prev in zip(probs[4:], sols[3:-1])]
+        dist = []
+        for p, prev in zip(probs[4:], sols[3:-1]):
+            opt = solve_tight(p, admm.warm_start(p, prev))
+            lam = admm._rho_rows(cfg, opt.rho_factor) * opt.P
+            w = admm.warm_start(p, prev)
+            lam_w = admm._rho_rows(cfg, w.rho_factor) * w.P
+            dist.append({"shifted": float(jnp.linalg.norm(lam_w - lam, axis=1).max()),
+                         "zero": float(jnp.linalg.norm(lam, axis=1).max()),
+                         "tight_iters": int(opt.iters), "tight_converged": bool(opt.converged)})
+        cold = np.mean(iters["cold"])
+        for v in variants:
+            m = float(np.mean(iters[v]))
+            rows.append({"device": device_name(), "gait": name, "start": v,
+                         "iters": iters[v], "iters_mean": round(m, 2),
+                         "ratio_to_cold": round(m / cold, 3)})
+            print(f"{name:>5} {v:>15} {str(iters[v]):>32} {m:>6.2f} {m / cold:>6.2f}")
+        for i, d in enumerate(dist):
+            note = "" if d["tight_converged"] else ", not converged"
+            print(f"{name:>5} replan {i + 4}: multipliers' largest distance to a tight "
+                  f"optimum ({d['tight_iters']} iterations{note}): shifted "
+                  f"{d['shifted']:.1f}, zero {d['zero']:.1f}")
+        rows.append({"device": device_name(), "gait": name, "start": "multiplier_distance",
+                     "replans": dist, "seconds": round(time.perf_counter() - t0, 1)})
+    if not args.no_write:
+        print("wrote", write_results("warm_start_variants", rows))
+
+
+if __name__ == "__main__":
+    main()
