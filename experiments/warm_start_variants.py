@@ -9,6 +9,8 @@ follows each plan exactly, 0.05 s apart, jump at the public stance 0.4) and star
 replan of 4..9 from one of:
 
   shifted      the library's warm start (states, forces and multipliers shifted)
+  carry_rho    the shifted start at the previous solve's penalty factor (the library
+               restarts at factor 1 with the same multipliers)
   zero_duals   the shifted states and forces, multipliers (P, U) zero
   adjoint_tail the shifted start with the last K intervals' dynamics multipliers
                recomputed by the adjoint recursion from its own (x, f)
@@ -80,6 +82,9 @@ def main(argv=None) -> None:
         if prev is None or variant == "cold":
             return None
         w = admm.warm_start(problem, prev)
+        if variant == "carry_rho":
+            k = prev.rho_factor
+            return w.replace(P=w.P / k, U=w.U / k, rho_factor=k)
         if variant == "zero_duals":
             return w.replace(P=jnp.zeros_like(w.P), U=jnp.zeros_like(w.U))
         if variant.startswith("adjoint"):
@@ -89,8 +94,8 @@ def main(argv=None) -> None:
             return w.replace(P=jnp.where(tail, p_adj, w.P))
         return w
 
-    variants = ["shifted", "zero_duals", "adjoint_tail_1", "adjoint_tail_2", "adjoint_all",
-                "cold"]
+    variants = ["shifted", "carry_rho", "zero_duals", "adjoint_tail_1", "adjoint_tail_2",
+                "adjoint_all", "cold"]
     rows = []
     print(f"{'gait':>5} {'start':>15} {'iterations (replans 4..)':>32} {'mean':>6} {'x cold':>6}")
     for name in args.gaits:
