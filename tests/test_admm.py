@@ -231,3 +231,19 @@ def test_spd_inverse_matches_numpy():
                 got = np.asarray(admm.spd_inverse(jnp.asarray(A, dtype)))
             want = np.linalg.inv(A)
             np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
+
+
+def test_adjoint_duals_recover_the_multipliers_at_an_optimum():
+    """experiments.warm_start_variants recomputes dynamics multipliers from (x, f) by the
+    adjoint recursion; at a tightly converged solution they are the solver's own."""
+    from experiments.warm_start_variants import adjoint_duals
+
+    gait, cfg = get_gait("trot"), ocp.default_config("trot")
+    tight = replace(cfg, tol_primal=1e-7, tol_dual=1e-6, max_iters=600)
+    p = scenarios.nominal_problem(gait, cfg, [0.5, 0.0, 0.0], t0=0.2)
+    s = jax.jit(lambda p: admm.solve(p, tight))(p)
+    assert bool(s.converged)
+    lam = admm._rho_rows(cfg, s.rho_factor) * s.P
+    lam_adj = admm._rho_rows(cfg, 1.0) * adjoint_duals(p, cfg, s.x, s.f, s.U * s.rho_factor)
+    scale = float(jnp.abs(lam).max())  # about 9e3 here
+    np.testing.assert_allclose(lam_adj, lam, atol=1e-4 * scale)
