@@ -115,9 +115,9 @@ def main(argv=None) -> None:
                         for p, prev in zip(probs[4:], sols[3:-1])]
         dist = []
         for p, prev in zip(probs[4:], sols[3:-1]):
-            opt = solve_tight(p, admm.warm_start(p, prev))
-            lam = admm._rho_rows(cfg, opt.rho_factor) * opt.P
             w = admm.warm_start(p, prev)
+            opt = solve_tight(p, w)
+            lam = admm._rho_rows(cfg, opt.rho_factor) * opt.P
             lam_w = admm._rho_rows(cfg, w.rho_factor) * w.P
             dist.append({"shifted": float(jnp.linalg.norm(lam_w - lam, axis=1).max()),
                          "zero": float(jnp.linalg.norm(lam, axis=1).max()),
