@@ -30,11 +30,20 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # quiet XLA cache-loader logs
 
 
-# a run leaves this device's rows of other settings (bench_all's centroidal, then its
-# compaction tuning); rows from before a field: the device's default precision, plain
-# vmap, the one chunk size there was
-KEY = dict(gait=None, batch=None, warm=None, matmul_precision="default", lockstep_iters=0,
-           straggler_chunk=0.0625)
+def KEY(r: dict) -> tuple:
+    """The setting a row measured: a run leaves this device's rows of other settings
+    (bench_all's centroidal, then its compaction tuning). Rows from before a field: the
+    device's default precision, plain vmap, the one chunk size there was. Settings that
+    ran the same program share a key, so a new row replaces its older twin: a CPU
+    computes full float32 at any precision, and a batch under COMPACT_MIN_BATCH or with
+    compaction off runs plain vmap whatever its lockstep and chunk fields say."""
+    from centroidal import batching
+
+    prec = "highest" if r["device"].startswith("cpu") else r.get("matmul_precision", "default")
+    lock, chunk = r.get("lockstep_iters", 0), r.get("straggler_chunk", 0.0625)
+    if r["batch"] < batching.COMPACT_MIN_BATCH or lock == 0:
+        lock, chunk = 0, None
+    return r["gait"], r["batch"], r["warm"], prec, lock, chunk
 
 
 def _compaction(text: str) -> tuple[int, float]:
@@ -193,8 +202,11 @@ def plot(path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     base = CentroidalConfig.lockstep_iters, CentroidalConfig.straggler_chunk
 
-    def key(r):  # a row from before a field: KEY's value for it
-        return (r["device"], *(r.get(k, d) for k, d in KEY.items() if k != "batch"))
+    def key(r):  # one line per device and setting; batches under compaction's minimum
+        #         join the line of their run's setting
+        g, _, warm, prec, _, _ = KEY(r)
+        return (r["device"], g, warm, prec, r.get("lockstep_iters", 0),
+                r.get("straggler_chunk", 0.0625))
 
     def how(lock, chunk):
         if not lock:

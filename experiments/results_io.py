@@ -78,7 +78,9 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
     keys: those devices' earlier rows are kept too where their values of `keys` differ
     from every new row's (a run of some settings leaves the rows of the others); the new
     rows then carry their run's git_commit, and meta["runs"] keeps every run's entry.
-    A dict of keys gives the value a row without the field has (one written before it).
+    A dict of keys gives the value a row without the field has (one written before it);
+    a function of a row gives the key itself (where settings that differ in their fields
+    ran the same program, e.g. a CPU's precisions).
 
     A benchmark writes after every row with complete=False and once more at its end
     (complete=True): a run cut off by a time limit keeps the rows it measured, and its
@@ -86,8 +88,11 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
     path = (out_dir or RESULTS) / f"{name}.json"
     m = meta() | extra_meta | {"complete": complete}
     mine = {m["device"]} | {r.get("device") for r in rows}
-    items = list(keys.items() if isinstance(keys, dict) else ((k, None) for k in keys or ()))
-    key = (lambda r: tuple(r.get(k, d) for k, d in items)) if items else None
+    if callable(keys):
+        key = keys
+    else:
+        items = list(keys.items() if isinstance(keys, dict) else ((k, None) for k in keys or ()))
+        key = (lambda r: tuple(r.get(k, d) for k, d in items)) if items else None
     if key:
         rows = [{**r, "git_commit": r.get("git_commit", m["git_commit"])} for r in rows]
     kept, runs = [], []

@@ -56,3 +56,24 @@ def test_keys_keep_this_devices_rows_of_other_settings(tmp_path):
     # the earlier run's entry stays, this process's partial write is replaced by its last
     assert [x.get("started") for x in got["meta"]["runs"]][0] == "old"
     assert len(got["meta"]["runs"]) == 2 and got["meta"]["runs"][1]["complete"] is True
+
+
+def test_centroidal_key_joins_rows_that_ran_the_same_program(tmp_path):
+    """bench_centroidal's key: a CPU row of any precision, and a small or plain-vmap
+    batch whatever its compaction fields, is replaced by the new row of the same
+    program; a GPU's precisions and a large batch's compaction settings stay apart."""
+    from experiments.bench_centroidal import KEY
+
+    dev, path = device_name(), tmp_path / "bench_centroidal.json"
+    old = [dict(device=dev, gait="jump", batch=1, warm=True, v=1),  # before the fields
+           dict(device=dev, gait="jump", batch=256, warm=True, v=2),  # plain vmap then
+           dict(device="NVIDIA H100", gait="jump", batch=1, warm=True, v=3)]
+    path.write_text(json.dumps({"meta": {"runs": []}, "rows": old}))
+    new = [dict(device=dev, gait="jump", batch=b, warm=True, matmul_precision="highest",
+                lockstep_iters=32, straggler_chunk=0.0625, v=10 + b) for b in (1, 256)]
+    write_results("bench_centroidal", new, tmp_path, keys=KEY)
+    got = json.loads(path.read_text())["rows"]
+    assert sorted(r["v"] for r in got) == [2, 3, 11, 266]
+    gpu = dict(device="NVIDIA H100", gait="jump", batch=4096, warm=True, lockstep_iters=32)
+    assert KEY(gpu | {"matmul_precision": "highest"}) != KEY(gpu)
+    assert KEY(gpu | {"straggler_chunk": 0.125}) != KEY(gpu)
