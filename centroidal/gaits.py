@@ -115,7 +115,12 @@ GAITS: dict[str, Gait] = {
              stand_first=0.3),
         Gait("gallop", 0.5, 0.35, (0.0, 0.8, 0.7, 0.5), 0.08, 0.26, 2.0, 3.5, 0.1,
              stand_first=0.3),
-        Gait("walk", 0.6, 0.8, (0.6, 0.0, 0.2, 0.8), 0.05, 0.24, 0.5, 3.5, 0.15),
+        Gait("walk", 0.6, 0.8, (0.6, 0.0, 0.2, 0.8), 0.05, 0.24, 1.0, 3.5, 0.15,
+             notes="horizon 0.5 -> 1.0 T (0.3 -> 0.6 s, 6 -> 12 knots; 2026-12-21): with "
+                   "0.3 s the plan saw at most one swing ahead, the base drifted sideways "
+                   "(vy to -0.5 m/s at 0.3 m/s forward) and rolled 6 -> 26 deg over five "
+                   "cycles, falling at 2.97 s; with 0.6 s it settles into a limit cycle "
+                   "(roll -4 to +6 deg, vy within 0.06 m/s)"),
         Gait("pace", 0.5, 0.6, (0.0, 0.5, 0.0, 0.5), 0.05, 0.22, 1.0, 3.0, 0.05,
              notes="not in the public set: lateral pairs with trot's timing"),
         Gait("stand", 0.5, 1.0, (0.0, 0.0, 0.0, 0.0), 0.0, 0.26, 2.0, 3.0, 0.1),
