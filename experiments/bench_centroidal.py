@@ -37,13 +37,26 @@ def KEY(r: dict) -> tuple:
     ran the same program share a key, so a new row replaces its older twin: a CPU
     computes full float32 at any precision, and a batch under COMPACT_MIN_BATCH or with
     compaction off runs plain vmap whatever its lockstep and chunk fields say."""
-    from centroidal import batching
+    from centroidal.ocp import CentroidalConfig
 
     prec = "highest" if r["device"].startswith("cpu") else r.get("matmul_precision", "default")
-    lock, chunk = r.get("lockstep_iters", 0), r.get("straggler_chunk", 0.0625)
-    if r["batch"] < batching.COMPACT_MIN_BATCH or lock == 0:
+    lock, chunk = _compaction_fields(r)
+    if _plain_vmap(lock, CentroidalConfig.max_iters, r["batch"]):  # the bench keeps max_iters
         lock, chunk = 0, None
     return r["gait"], r["batch"], r["warm"], prec, lock, chunk
+
+
+def _compaction_fields(r: dict) -> tuple[int, float]:
+    """A row's lockstep_iters and straggler_chunk (before the fields: plain vmap, the one
+    chunk size there was)."""
+    return r.get("lockstep_iters", 0), r.get("straggler_chunk", 0.0625)
+
+
+def _plain_vmap(lockstep_iters: int, max_iters: int, batch: int) -> bool:
+    """A batch solved by plain vmap: compaction off, or a batch below its minimum."""
+    from centroidal import batching
+
+    return batching.plain(lockstep_iters, max_iters) or batch < batching.COMPACT_MIN_BATCH
 
 
 def _compaction(text: str) -> tuple[int, float]:
@@ -178,9 +191,7 @@ def main() -> None:
 
 def _variant(cfg, batch: int) -> str:
     """How a batch was solved: "plain vmap" or "lockstep L, chunks F"."""
-    from centroidal import batching
-
-    if batching.plain(cfg.lockstep_iters, cfg.max_iters) or batch < batching.COMPACT_MIN_BATCH:
+    if _plain_vmap(cfg.lockstep_iters, cfg.max_iters, batch):
         return "plain vmap"
     return f"lockstep {cfg.lockstep_iters}, chunks {cfg.straggler_chunk:g}"
 
@@ -205,8 +216,7 @@ def plot(path) -> None:
     def key(r):  # one line per device and setting; batches under compaction's minimum
         #         join the line of their run's setting
         g, _, warm, prec, _, _ = KEY(r)
-        return (r["device"], g, warm, prec, r.get("lockstep_iters", 0),
-                r.get("straggler_chunk", 0.0625))
+        return (r["device"], g, warm, prec, *_compaction_fields(r))
 
     def how(lock, chunk):
         if not lock:
