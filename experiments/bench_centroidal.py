@@ -210,7 +210,7 @@ def plot(path) -> None:
     from centroidal.ocp import CentroidalConfig
 
     rows = json.loads(path.read_text())["rows"]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     base = CentroidalConfig.lockstep_iters, CentroidalConfig.straggler_chunk
 
     def key(r):  # one line per device and setting; batches under compaction's minimum
@@ -226,12 +226,13 @@ def plot(path) -> None:
 
     for k in sorted({key(r) for r in rows}):
         rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])
-        ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], "o-",
+        mark = "o" if "H100" in k[0] else "s" if "H200" in k[0] else "^"  # by device
+        ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], mark + "-",
                 label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}{how(*k[4:])}), {k[0]}")
     ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
            title="Centroidal ADMM throughput")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5))  # beside the axes
     fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=120)
 
