@@ -189,8 +189,9 @@ def main(argv=None) -> None:
     if not args.no_write:
         from experiments.results_io import write_results
 
-        # write_results's meta asks JAX for the device: every step has ended by now
-        print(f"wrote {write_results('bench_all', rows)}")
+        # write_results's meta asks JAX for the device: every step has ended by now; a
+        # run of some steps keeps the device's rows of the others
+        print(f"wrote {write_results('bench_all', rows, keys=('step',))}")
 
 
 if __name__ == "__main__":
