@@ -1,4 +1,5 @@
-"""Whole-body kinematics against MuJoCo C and finite differences, in float64."""
+"""Whole-body kinematics and the kinematic OCP's derivatives against MuJoCo C and finite
+differences (in the tangent space), in float64."""
 
 import copy
 
@@ -110,3 +111,82 @@ def test_quaternion_maps_round_trip():
             np.testing.assert_allclose(K.quat_log(K.quat_exp(jnp.asarray(w))), w, atol=1e-12)
         g = jax.grad(lambda w: K.quat_exp(w)[1])(jnp.zeros(3))  # smooth at zero
         np.testing.assert_allclose(g, [0.5, 0, 0], atol=1e-12)
+
+
+def _central_difference(fun, n, eps=1e-6):
+    """d fun / d delta at delta = 0 by central differences, one column per direction."""
+    cols = [(fun(eps * e) - fun(-eps * e)) / (2 * eps) for e in np.eye(n)]
+    return np.stack(cols, axis=-1)
+
+
+def test_feet_jacobian_matches_finite_differences_in_the_tangent_space(setup):
+    """Foot positions along q (+) delta, the base orientation perturbed on SO(3) (not its
+    quaternion components): central differences equal the analytic foot Jacobian."""
+    env, q, _ = setup
+    with jax.enable_x64(True):
+        kin = K.Kinematics.from_env(env)
+        qj = jnp.asarray(q)
+        jac = np.asarray(kin.feet_jacobian(qj))  # (4, 3, 18)
+        fd = _central_difference(
+            lambda d: np.asarray(kin.feet_pos(K.integrate(qj, jnp.asarray(d)))), 18)
+    np.testing.assert_allclose(jac, fd, atol=1e-8)
+
+
+def test_kinematic_ocp_derivatives_match_finite_differences_in_float64(setup):
+    """What iLQR differentiates (eq. 2 with the jump's weights, knee-limit term active):
+    its dynamics Jacobians A, B and residual Jacobians Rx, Ru, taken by forward-mode
+    autodiff in the tangent space, against central differences of x (+) dx (quaternion
+    perturbed on SO(3)) and u + du, at a random state, controls and references."""
+    from centroidal import ilqr
+    from centroidal import wholebody as W
+
+    env, q, v = setup
+    rng = np.random.default_rng(11)
+    T = 2
+    with jax.enable_x64(True):
+        kin = K.Kinematics.from_env(env)
+        w = W.default_weights("jump")
+        assert w.knee_limit > 0
+        prob = W.make_problem(kin, w)
+        q1 = q.copy()
+        q1[W.KNEES[0]] = 0.2  # a front knee bent the wrong way: the knee term is active
+        x0 = jnp.asarray(np.concatenate([q1, v]))
+        u = jnp.asarray(rng.normal(size=(T, 18)))
+        refs = W.KinematicRefs(
+            com=jnp.asarray(rng.normal(size=(T + 1, 3)) * 0.1),
+            com_vel=jnp.asarray(rng.normal(size=(T + 1, 3)) * 0.3),
+            h=jnp.asarray(rng.normal(size=(T + 1, 3)) * 0.1),
+            feet=jnp.asarray(rng.normal(size=(T + 1, 4, 3)) * 0.2),
+            q_nom=jnp.broadcast_to(jnp.asarray(env.q0, jnp.float64), (T + 1, 19)),
+            dt=jnp.asarray([0.01, 0.05]))
+        x = ilqr.rollout(prob, refs, x0, u)
+        A, B, r, Rx, Ru, rT, RT = ilqr._linearise(prob, refs, x, u)
+        assert np.asarray(W.knee_violation(x0[:19], w.knee_margin)).max() > 0.1
+        for k in range(T):
+            xk, xk1, uk = x[k], x[k + 1], u[k]
+
+            def dyn(dx, du):
+                return np.asarray(prob.difference(
+                    xk1, prob.dynamics(prob.integrate(xk, jnp.asarray(dx)),
+                                       uk + jnp.asarray(du), k, refs)))
+
+            def res(dx, du):
+                return np.asarray(prob.residual(prob.integrate(xk, jnp.asarray(dx)),
+                                                uk + jnp.asarray(du), k, refs))
+
+            zx, zu = np.zeros(36), np.zeros(18)
+            for got, fd in [(A[k], _central_difference(lambda d: dyn(d, zu), 36)),
+                            (B[k], _central_difference(lambda d: dyn(zx, d), 18)),
+                            (Rx[k], _central_difference(lambda d: res(d, zu), 36)),
+                            (Ru[k], _central_difference(lambda d: res(zx, d), 18))]:
+                got = np.asarray(got)
+                scale = max(1.0, np.abs(fd).max())
+                np.testing.assert_allclose(got, fd, atol=1e-6 * scale)
+            np.testing.assert_allclose(np.asarray(r[k]), res(zx, zu), rtol=1e-12)
+
+        def resT(dx):
+            return np.asarray(prob.residual(prob.integrate(x[T], jnp.asarray(dx)),
+                                            jnp.zeros(18), T, refs))
+
+        fdT = _central_difference(resT, 36)
+        np.testing.assert_allclose(np.asarray(RT), fdT, atol=1e-6 * max(1.0, np.abs(fdT).max()))
