@@ -159,34 +159,45 @@ def test_kinematic_ocp_derivatives_match_finite_differences_in_float64(setup):
             feet=jnp.asarray(rng.normal(size=(T + 1, 4, 3)) * 0.2),
             q_nom=jnp.broadcast_to(jnp.asarray(env.q0, jnp.float64), (T + 1, 19)),
             dt=jnp.asarray([0.01, 0.05]))
-        x = ilqr.rollout(prob, refs, x0, u)
-        A, B, r, Rx, Ru, rT, RT = ilqr._linearise(prob, refs, x, u)
         assert np.asarray(W.knee_violation(x0[:19], w.knee_margin)).max() > 0.1
-        for k in range(T):
-            xk, xk1, uk = x[k], x[k + 1], u[k]
 
-            def dyn(dx, du):
-                return np.asarray(prob.difference(
-                    xk1, prob.dynamics(prob.integrate(xk, jnp.asarray(dx)),
-                                       uk + jnp.asarray(du), k, refs)))
+        def central(f, n, eps=1e-6):  # columns d f / d delta_i, all i in one vmap
+            d = eps * jnp.eye(n)
+            return ((jax.vmap(f)(d) - jax.vmap(f)(-d)) / (2 * eps)).T
 
-            def res(dx, du):
-                return np.asarray(prob.residual(prob.integrate(xk, jnp.asarray(dx)),
-                                                uk + jnp.asarray(du), k, refs))
+        @jax.jit
+        def check(x0, u, refs):
+            x = ilqr.rollout(prob, refs, x0, u)
+            zx, zu = jnp.zeros(36), jnp.zeros(18)
+            fds = []
+            for k in range(T + 1):  # k = T: the terminal knot (zero control)
+                xk, uk = x[k], (u[k] if k < T else zu)
 
-            zx, zu = np.zeros(36), np.zeros(18)
-            for got, fd in [(A[k], _central_difference(lambda d: dyn(d, zu), 36)),
-                            (B[k], _central_difference(lambda d: dyn(zx, d), 18)),
-                            (Rx[k], _central_difference(lambda d: res(d, zu), 36)),
-                            (Ru[k], _central_difference(lambda d: res(zx, d), 18))]:
-                got = np.asarray(got)
-                scale = max(1.0, np.abs(fd).max())
-                np.testing.assert_allclose(got, fd, atol=1e-6 * scale)
-            np.testing.assert_allclose(np.asarray(r[k]), res(zx, zu), rtol=1e-12)
+                def res(dx, du, xk=xk, uk=uk, k=k):
+                    return prob.residual(prob.integrate(xk, dx), uk + du, k, refs)
 
-        def resT(dx):
-            return np.asarray(prob.residual(prob.integrate(x[T], jnp.asarray(dx)),
-                                            jnp.zeros(18), T, refs))
+                def dyn(dx, du, xk=xk, uk=uk, k=k):
+                    return prob.difference(
+                        x[k + 1], prob.dynamics(prob.integrate(xk, dx), uk + du, k, refs))
 
-        fdT = _central_difference(resT, 36)
-        np.testing.assert_allclose(np.asarray(RT), fdT, atol=1e-6 * max(1.0, np.abs(fdT).max()))
+                fd = dict(r=res(zx, zu), Rx=central(lambda d: res(d, zu), 36))
+                if k < T:
+                    fd |= dict(Ru=central(lambda d: res(zx, d), 18),
+                               A=central(lambda d: dyn(d, zu), 36),
+                               B=central(lambda d: dyn(zx, d), 18))
+                fds.append(fd)
+            return ilqr._linearise(prob, refs, x, u), fds
+
+        (A, B, r, Rx, Ru, rT, RT), fds = check(x0, u, refs)
+
+    def close(got, fd):
+        fd = np.asarray(fd)
+        np.testing.assert_allclose(np.asarray(got), fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+    for k in range(T):
+        fd = fds[k]
+        np.testing.assert_allclose(np.asarray(r[k]), np.asarray(fd["r"]), rtol=1e-12)
+        for got, name in [(A[k], "A"), (B[k], "B"), (Rx[k], "Rx"), (Ru[k], "Ru")]:
+            close(got, fd[name])
+    np.testing.assert_allclose(np.asarray(rT), np.asarray(fds[T]["r"]), rtol=1e-12)
+    close(RT, fds[T]["Rx"])
