@@ -113,10 +113,11 @@ def test_quaternion_maps_round_trip():
         np.testing.assert_allclose(g, [0.5, 0, 0], atol=1e-12)
 
 
-def _central_difference(fun, n, eps=1e-6):
-    """d fun / d delta at delta = 0 by central differences, one column per direction."""
-    cols = [(fun(eps * e) - fun(-eps * e)) / (2 * eps) for e in np.eye(n)]
-    return np.stack(cols, axis=-1)
+def _central(fun, n, eps=1e-6):
+    """d fun / d delta at delta = 0 by central differences, every direction in one vmap;
+    the derivative axis last."""
+    d = eps * jnp.eye(n)
+    return jnp.moveaxis((jax.vmap(fun)(d) - jax.vmap(fun)(-d)) / (2 * eps), 0, -1)
 
 
 def test_feet_jacobian_matches_finite_differences_in_the_tangent_space(setup):
@@ -127,8 +128,7 @@ def test_feet_jacobian_matches_finite_differences_in_the_tangent_space(setup):
         kin = K.Kinematics.from_env(env)
         qj = jnp.asarray(q)
         jac = np.asarray(kin.feet_jacobian(qj))  # (4, 3, 18)
-        fd = _central_difference(
-            lambda d: np.asarray(kin.feet_pos(K.integrate(qj, jnp.asarray(d)))), 18)
+        fd = np.asarray(_central(lambda d: kin.feet_pos(K.integrate(qj, d)), 18))
     np.testing.assert_allclose(jac, fd, atol=1e-8)
 
 
@@ -161,10 +161,6 @@ def test_kinematic_ocp_derivatives_match_finite_differences_in_float64(setup):
             dt=jnp.asarray([0.01, 0.05]))
         assert np.asarray(W.knee_violation(x0[:19], w.knee_margin)).max() > 0.1
 
-        def central(f, n, eps=1e-6):  # columns d f / d delta_i, all i in one vmap
-            d = eps * jnp.eye(n)
-            return ((jax.vmap(f)(d) - jax.vmap(f)(-d)) / (2 * eps)).T
-
         @jax.jit
         def check(x0, u, refs):
             x = ilqr.rollout(prob, refs, x0, u)
@@ -180,11 +176,11 @@ def test_kinematic_ocp_derivatives_match_finite_differences_in_float64(setup):
                     return prob.difference(
                         x[k + 1], prob.dynamics(prob.integrate(xk, dx), uk + du, k, refs))
 
-                fd = dict(r=res(zx, zu), Rx=central(lambda d: res(d, zu), 36))
+                fd = dict(r=res(zx, zu), Rx=_central(lambda d: res(d, zu), 36))
                 if k < T:
-                    fd |= dict(Ru=central(lambda d: res(zx, d), 18),
-                               A=central(lambda d: dyn(d, zu), 36),
-                               B=central(lambda d: dyn(zx, d), 18))
+                    fd |= dict(Ru=_central(lambda d: res(zx, d), 18),
+                               A=_central(lambda d: dyn(d, zu), 36),
+                               B=_central(lambda d: dyn(zx, d), 18))
                 fds.append(fd)
             return ilqr._linearise(prob, refs, x, u), fds
 
