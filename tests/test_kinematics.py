@@ -172,12 +172,12 @@ def test_kinematic_ocp_derivatives_match_finite_differences_in_float64(setup):
                 def res(dx, du, xk=xk, uk=uk, k=k):
                     return prob.residual(prob.integrate(xk, dx), uk + du, k, refs)
 
-                def dyn(dx, du, xk=xk, uk=uk, k=k):
-                    return prob.difference(
-                        x[k + 1], prob.dynamics(prob.integrate(xk, dx), uk + du, k, refs))
-
                 fd = dict(r=res(zx, zu), Rx=_central(lambda d: res(d, zu), 36))
-                if k < T:
+                if k < T:  # the dynamics of interval k (none after the terminal knot)
+                    def dyn(dx, du, xk=xk, uk=uk, k=k):
+                        return prob.difference(
+                            x[k + 1], prob.dynamics(prob.integrate(xk, dx), uk + du, k, refs))
+
                     fd |= dict(Ru=_central(lambda d: res(zx, d), 18),
                                A=_central(lambda d: dyn(d, zu), 36),
                                B=_central(lambda d: dyn(zx, d), 18))
