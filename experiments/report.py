@@ -47,6 +47,22 @@ def _meta(results: Path) -> dict:
     return {}
 
 
+def _shared(row: dict) -> str:
+    return f" (together with {', '.join(row['shared_with'])})" if row.get("shared_with") else ""
+
+
+def pipeline_seconds(rows) -> tuple[float, list[str]]:
+    """The wall time of pipeline_stages rows, a stage shared by several gaits (their
+    networks trained together) counted once, and the devices they ran on."""
+    seen, total = set(), 0.0
+    for r in rows:
+        key = (r["stage"], tuple(r["shared_with"])) if r.get("shared_with") else id(r)
+        if key not in seen:
+            seen.add(key)
+            total += float(r["seconds"])
+    return total, sorted({r["device"] for r in rows})
+
+
 def classify(rate: float | None) -> str:
     if rate is None:
         return "not run"
@@ -149,9 +165,15 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     if tt or st:
         out += ["## Wall time", "", "| gait | stage / network | device | seconds |",
                 "|---|---|---|---|"]
-        out += [f"| {r['gait']} | {r['stage']} | {r['device']} | {r['seconds']:.0f} |" for r in st]
+        out += [f"| {r['gait']} | {r['stage']}{_shared(r)} | {r['device']} | "
+                f"{r['seconds']:.0f} |" for r in st]
         out += [f"| {r['gait']} | train {r['network']} ({r['epochs']} epochs, "
-                f"{r['samples']:,} samples) | {r['device']} | {r['seconds']:.0f} |" for r in tt]
+                f"{r['samples']:,} samples){_shared(r)} | {r['device']} | {r['seconds']:.0f} |"
+                for r in tt]
+        if st:
+            total, devs = pipeline_seconds(st)
+            out.append(f"| all | whole pipeline (the stages above, a shared one once) | "
+                       f"{', '.join(devs)} | {total:.0f} |")
         out.append("")
     pu = _rows(results, "push_recovery")
     if pu:

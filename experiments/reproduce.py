@@ -9,7 +9,8 @@
 and GAIT=VALUE items for one gait each (the recipes that reached the 95% on a 2-core CPU
 differ: trot wants input noise 0.1, jump 1.0 and more epochs).
 
-Stages, per gait, in order (each resumable; a finished stage is kept and skipped):
+Stages, in order, each over every gait before the next (each resumable; a finished
+stage is kept and skipped; --group-gaits trains the networks of all gaits together):
   collect   expert data from perturbed starts (learning.collect) -> WORK/GAIT/data
   train     the five networks of the paper (torque, structured and PD policies on the
             state, the estimator, the end-to-end PD network) -> WORK/GAIT/nets/NAME
@@ -180,6 +181,13 @@ def parse(argv=None) -> argparse.Namespace:
                    help="train the torque, structured and PD policies of a gait as one "
                         "vmapped group (learning.train_group: the same updates up to float "
                         "rounding, about one policy's time for three on a GPU)")
+    p.add_argument("--group-gaits", action="store_true",
+                   help="train the networks of every gait together (implies "
+                        "--group-policies): the policies of all gaits as one vmapped group, "
+                        "the estimators as one and the end-to-end networks as one "
+                        "(learning.train_group; each member on its own gait's data, with its "
+                        "own input noise and learning-rate schedule); the gaits need the same "
+                        "--epochs")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
     p.add_argument("--input-noise", nargs="+", default=["0.0"], metavar="[GAIT=]X",
@@ -246,9 +254,10 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
-        self.group_policies = bool(args.group_policies)
+        self.group_gaits = bool(args.group_gaits)
+        self.group_policies = bool(args.group_policies) or self.group_gaits
         if self.group_policies and self.train_procs > 1:
-            raise ValueError("--group-policies trains the policies in this process: leave "
+            raise ValueError("--group-policies and --group-gaits train in this process: leave "
                              "--train-procs at 1")
         self._input_noise = per_gait(args.input_noise, "--input-noise", _noise, 0.0)
         self._vector_floor = per_gait(args.vector_floor, "--vector-floor", _floor, 0.0)
@@ -269,6 +278,10 @@ class Run:
             from centroidal.gaits import get_gait
 
             get_gait(g)  # unknown gait: a clear error before any work
+        if self.group_gaits and len({self.epochs(g) for g in self.gaits}) > 1:
+            raise ValueError("--group-gaits trains the gaits' networks together: give them "
+                             "the same --epochs, got " +
+                             ", ".join(f"{g} {self.epochs(g)}" for g in self.gaits))
 
     def gait_dir(self, gait: str) -> Path:
         return self.work / gait
@@ -316,6 +329,18 @@ class Run:
                     "phase_encoding": self.policy_phase_encoding}
         return {k: vars(self)[k] for k in HISTORY_OPTIONS}
 
+    def train_config(self, gait: str, network: str, space: str):
+        """The learning.train.TrainConfig of one of a gait's networks."""
+        from learning import train
+
+        s = self.scale
+        return train.TrainConfig(network=network, action_space=space, epochs=self.epochs(gait),
+                                 batch_size=s.batch_size, seed=self.seed, unroll=s.unroll,
+                                 input_noise=self.noise(network, gait),
+                                 vector_floor=self.vector_floor(network, gait),
+                                 lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
+                                 **self.history(network))
+
     def training(self, gait: str) -> dict:
         """What a gait's networks were trained with (its train marker)."""
         return dict(input_noise=self.noise("policy", gait),
@@ -354,7 +379,7 @@ def stage_collect(run: Run, gait: str) -> dict:
                 complete=man.get("complete", False))
 
 
-def stage_train(run: Run, gait: str) -> dict:
+def stage_train(run: Run, gait: str, shared_with=()) -> dict:
     from learning import store, train
 
     s, epochs = run.scale, run.epochs(gait)
@@ -365,16 +390,12 @@ def stage_train(run: Run, gait: str) -> dict:
         _train_in_processes(run, gait, data_dir, nets)
 
     def config(network, space):
-        return train.TrainConfig(network=network, action_space=space, epochs=epochs,
-                                 batch_size=s.batch_size, seed=run.seed, unroll=s.unroll,
-                                 input_noise=run.noise(network, gait),
-                                 vector_floor=run.vector_floor(network, gait),
-                                 lr_schedule=run.lr_schedule(gait), precise_bn=run.precise_bn,
-                                 **run.history(network))
+        return run.train_config(gait, network, space)
 
     grouped = [(name, space) for name, network, space in NETWORKS
                if network == "policy"] if run.group_policies else []
-    if grouped:  # the loop below then finds them trained
+    if grouped and not _trained(run, [(gait, n, "policy", sp) for n, sp in grouped]):
+        # the loop below then finds them trained
         from learning.train_group import train_group
 
         log(f"{gait}: train {', '.join(n for n, _ in grouped)} as one group ({epochs} "
@@ -405,8 +426,44 @@ def stage_train(run: Run, gait: str) -> dict:
     total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
-                group_policies=[n for n, _ in grouped],
+                group_policies=[n for n, _ in grouped], shared_with=list(shared_with),
                 **run.training(gait), wall_this_call=time.perf_counter() - t_stage)
+
+
+def _trained(run: Run, members) -> bool:
+    """Whether every (gait, run name, network, space) of members holds its last epoch."""
+    from learning import train
+
+    return all((run.gait_dir(g) / "nets" / name / "config.json").exists()
+               and max(train.saved_epochs(run.gait_dir(g) / "nets" / name), default=0)
+               >= run.epochs(g) for g, name, _, _ in members)
+
+
+def train_gaits_together(run: Run, gaits) -> None:
+    """--group-gaits: the networks of every gait in three vmapped groups (learning.
+    train_group), the policies of all gaits, the estimators, the end-to-end networks; each
+    member on its own gait's data, saved to WORK/GAIT/nets/NAME as stage_train saves it
+    (which then finds it trained and records it)."""
+    from learning import store
+    from learning.train_group import train_group
+
+    arrays = {}
+    for kind in ("policy", "estimator", "end_to_end"):
+        members = [(g, name, network, space) for g in gaits for name, network, space in NETWORKS
+                   if network == kind]
+        if _trained(run, members):
+            continue
+        for g in gaits:
+            if g not in arrays:
+                arrays[g] = store.load(run.gait_dir(g) / "data")
+        epochs = run.epochs(gaits[0])
+        log(f"{', '.join(gaits)}: train {len(members)} {kind} networks as one group "
+            f"({epochs} epochs, batch {run.scale.batch_size})")
+        train_group([run.train_config(g, n, sp) for g, _, n, sp in members],
+                    [arrays[g] for g, _, _, _ in members],
+                    [run.gait_dir(g) / "nets" / name for g, name, _, _ in members],
+                    log_every=max(1, epochs // 10),
+                    names=[f"{g}/{name}" for g, name, _, _ in members])
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -773,9 +830,11 @@ def write_results(run: Run) -> None:
                 info = json.loads(m.read_text())
             except (FileNotFoundError, json.JSONDecodeError):
                 continue
-            tables["pipeline_stages"].append(dict(gait=g, stage=stage,
-                                                  device=info.get("device", dev),
-                                                  seconds=round(info["seconds"], 1)))
+            row = dict(gait=g, stage=stage, device=info.get("device", dev),
+                       seconds=round(info["seconds"], 1))
+            if info.get("shared_with"):  # one time for these gaits together (count once)
+                row["shared_with"] = info["shared_with"]
+            tables["pipeline_stages"].append(row)
             if stage == "evaluate":
                 tables["eval_success"] += info["rows"]
                 tables["eval_episodes"] += info.get("episodes", [])  # markers from before: none
@@ -792,7 +851,9 @@ def write_results(run: Run) -> None:
                 tables["train_time"].append(dict(gait=g, network="all five", device=info["device"],
                                                  seconds=round(info["seconds"], 1),
                                                  epochs=run.epochs(g),
-                                                 samples=info["samples"]))
+                                                 samples=info["samples"],
+                                                 **({"shared_with": info["shared_with"]}
+                                                    if info.get("shared_with") else {})))
     for name, rows in tables.items():
         if rows:
             write(name, rows, run.results)
@@ -824,14 +885,21 @@ def main(argv=None) -> None:
                        else f"with {flag} {had}, not {want}")
                 raise SystemExit(f"{run.gait_dir(g)} holds networks trained {how}: pass "
                                  f"that value, or another --work for a new training")
-        for stage in STAGES:
-            if stage not in args.stages:
-                continue
-            if run.done(g, stage) is not None:
+    # stage by stage over the gaits: the data of every gait, then every network, then
+    # every evaluation (--group-gaits trains the gaits' networks together)
+    for stage in STAGES:
+        if stage not in args.stages:
+            continue
+        todo = [g for g in run.gaits if run.done(g, stage) is None]
+        for g in run.gaits:
+            if g not in todo:
                 log(f"{g}: {stage} already done ({run.marker(g, stage)})")
-                continue
+        shared = tuple(todo) if stage == "train" and run.group_gaits and len(todo) > 1 else ()
+        if shared:
+            train_gaits_together(run, list(shared))
+        for g in todo:
             log(f"{g}: {stage} ...")
-            info = STAGE_FNS[stage](run, g)
+            info = (stage_train(run, g, shared) if shared else STAGE_FNS[stage](run, g))
             info["device"] = dev
             run.finish(g, stage, info)
             log(f"{g}: {stage} done in {info['seconds']:.0f} s")

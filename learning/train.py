@@ -344,13 +344,27 @@ def optimizer(static: TrainConfig) -> optax.GradientTransformation:
     return optax.adam(static.lr)
 
 
+def epoch_batches(seed, epoch_index, n: int, b: int):
+    """An epoch's minibatches: sample indices (n // b, b), a permutation of the n training
+    samples drawn from (seed, epoch) with the last incomplete batch dropped, and one key
+    per minibatch (n // b, 2) for the input noise."""
+    key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
+    batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
+    keys = jax.random.split(jax.random.fold_in(key, 1), n // b)
+    return batches, keys
+
+
 def epoch_functions(static: TrainConfig, net):
-    """(test_loss, epoch) of one network `net` (a flax module) under the static
+    """(test_loss, epoch, steps) of one network `net` (a flax module) under the static
     configuration, unjitted and unbatched, on explicit arrays: inputs x, targets y,
     the test split's row mask `rows` (chunks, C) and a column mask `cols` (d_out,) of
     the targets that count (all ones for one network; learning.train_group pads the
     outputs of several networks to one width and masks the padding). The L1 losses are
-    means over the counted entries."""
+    means over the counted entries. steps(state, scale, noise, x_train, y_train, cols,
+    batches, keys, valid) runs given minibatches (epoch_batches) with input noise of
+    std `noise` (compiled in only if static.input_noise > 0); a step whose `valid` is
+    False leaves the state as it is (learning.train_group: members with fewer
+    minibatches than the longest)."""
     tx = optimizer(static)
 
     def test_loss(state, x_test, y_test, rows, cols):
@@ -361,11 +375,11 @@ def epoch_functions(static: TrainConfig, net):
         total = jax.lax.map(chunk, (x_test, y_test, rows)).sum()
         return total / (rows.sum() * cols.sum())
 
-    def step(x_train, y_train, cols, scale, state, idx_key):
-        idx, key = idx_key
+    def step(x_train, y_train, cols, scale, noise_std, state, inp):
+        idx, key, ok = inp if len(inp) == 3 else (*inp, None)
         x = x_train[idx]
         if static.input_noise > 0:
-            noise = static.input_noise * jax.random.normal(key, x.shape, x.dtype)
+            noise = noise_std * jax.random.normal(key, x.shape, x.dtype)
             x = x + noise.at[:, -static.phase_dim:].set(0.0)  # the phase is exact
 
         def loss_fn(params):
@@ -377,18 +391,23 @@ def epoch_functions(static: TrainConfig, net):
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         # Adam's step is linear in its rate: scaling it is Adam at lr * scale (1: as is)
         updates = jax.tree.map(lambda u: u * scale, updates)
-        return TrainState(optax.apply_updates(state.params, updates), bs, opt_state), loss
+        new = TrainState(optax.apply_updates(state.params, updates), bs, opt_state)
+        if ok is not None:  # a padded step: nothing changes
+            new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
+        return new, loss
+
+    def steps(state, scale, noise, x_train, y_train, cols, batches, keys, valid=None):
+        inp = (batches, keys) if valid is None else (batches, keys, valid)
+        return jax.lax.scan(functools.partial(step, x_train, y_train, cols, scale, noise),
+                            state, inp, unroll=static.unroll)
 
     def epoch(state, seed, epoch_index, scale, x_train, y_train, cols, x_test, y_test, rows):
-        key = jax.random.fold_in(jax.random.split(jax.random.PRNGKey(seed))[1], epoch_index)
-        n, b = x_train.shape[0], static.batch_size
-        batches = jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
-        keys = jax.random.split(jax.random.fold_in(key, 1), n // b)  # input noise only
-        state, losses = jax.lax.scan(functools.partial(step, x_train, y_train, cols, scale),
-                                     state, (batches, keys), unroll=static.unroll)
+        batches, keys = epoch_batches(seed, epoch_index, x_train.shape[0], static.batch_size)
+        state, losses = steps(state, scale, static.input_noise, x_train, y_train, cols,
+                              batches, keys)
         return state, losses.mean(), test_loss(state, x_test, y_test, rows, cols)
 
-    return test_loss, epoch
+    return test_loss, epoch, steps
 
 
 @functools.lru_cache(maxsize=16)
@@ -397,7 +416,7 @@ def _compiled(static: TrainConfig):
     (seeds and epochs reset, so another seed or length reuses the compiled functions)."""
     net, d_in, d_out = static.network_module()
     tx = optimizer(static)
-    tl, ep = epoch_functions(static, net)
+    tl, ep, _ = epoch_functions(static, net)
     cols = jnp.ones(d_out, jnp.float32)
 
     def init(seed):

@@ -259,3 +259,40 @@ def test_group_policies_is_an_in_process_option():
     assert reproduce.Run(reproduce.parse(["--quick", "--group-policies"])).group_policies
     with pytest.raises(ValueError, match="leave --train-procs at 1"):
         reproduce.Run(reproduce.parse(["--quick", "--group-policies", "--train-procs", "2"]))
+
+
+def test_group_gaits_trains_every_gait_together_and_counts_the_time_once(tmp_path):
+    """--group-gaits: the train stage of two gaits as three vmapped groups (policies,
+    estimators, end-to-end networks), each network in its gait's run directory, each
+    gait's marker naming the gaits it shared the time with; the report's whole-pipeline
+    total counts that time once. Unequal epochs are refused before any work."""
+    from test_train import synthetic
+
+    from experiments import report
+    from learning import store, train
+
+    with pytest.raises(ValueError, match="the same --epochs, got trot 1, bound 2"):
+        reproduce.Run(reproduce.parse(["--quick", "--gaits", "trot", "bound", "--group-gaits",
+                                       "--epochs", "1", "bound=2"]))
+    work, res = tmp_path / "w", tmp_path / "r"
+    for i, g in enumerate(("trot", "bound")):
+        w = store.ShardWriter(work / g / "data", {"gait": g}, {})
+        w.write(0, synthetic(k=8, t=40 + 10 * i, seed=i), 0)
+        w.finish()
+        (work / g / "collect.json").write_text(json.dumps(dict(seconds=2.0)))
+    reproduce.main(["--quick", "--gaits", "trot", "bound", "--group-gaits", "--epochs", "1",
+                    "--input-noise", "trot=0.1", "0.0", "--work", str(work), "--results",
+                    str(res), "--stages", "collect", "train"])
+    for g in ("trot", "bound"):
+        m = json.loads((work / g / "train.json").read_text())
+        assert m["shared_with"] == ["trot", "bound"] and m["input_noise"] == (
+            0.1 if g == "trot" else 0.0)
+        for name, _, _ in reproduce.NETWORKS:
+            r = train.read_run(work / g / "nets" / name)
+            assert r.step == 1 and r.config.input_noise == (
+                0.1 if g == "trot" and name.startswith("policy") else 0.0)
+    rows = json.loads((res / "pipeline_stages.json").read_text())["rows"]
+    tr = [r for r in rows if r["stage"] == "train"]
+    assert len(tr) == 2 and tr[0]["seconds"] == tr[1]["seconds"] > 0
+    total, _ = report.pipeline_seconds(rows)
+    assert total == pytest.approx(2.0 + 2.0 + tr[0]["seconds"], abs=0.2)

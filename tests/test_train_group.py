@@ -1,5 +1,6 @@
-"""learning.train_group: the policies of three action spaces trained as one vmapped
-group take learning.train's updates, save run directories of their own and resume."""
+"""learning.train_group: networks trained as one vmapped group (the policies of three
+action spaces, networks of several datasets) take learning.train's updates, save run
+directories of their own and resume."""
 
 from dataclasses import replace
 
@@ -67,12 +68,66 @@ def test_group_checkpoints_resume_and_load(data, configs, tmp_path):
                     [dirs[0], dirs[1], tmp_path / "fresh"], verbose=False)
 
 
+def test_members_with_datasets_of_their_own_take_their_own_updates(data):
+    """Two estimators and two policies, each on its own dataset (other sizes: other
+    minibatch counts, test chunks) and with its own input noise and learning-rate
+    schedule, grouped: each member as train_many alone."""
+    other = synthetic(k=14, t=45, seed=4)  # fewer rollouts, shorter: fewer minibatches
+    # the policies one epoch: after more, the L1 output bias's rounding (above) spreads
+    # (the structured targets of `other` are noise to which an L1 fit is so sensitive that
+    # float rounding alone moves it 1e-3 in an epoch, grouped or not: PD there, the
+    # narrower output and the fewer minibatches on one member)
+    for cfgs, sets, tol in (([replace(TINY, network="estimator", epochs=2, lr=1e-3),
+                              replace(TINY, network="estimator", epochs=2, lr=1e-3,
+                                      input_noise=0.2, lr_schedule="cosine")],
+                             (data, other), 2e-5),
+                            ([replace(TINY, epochs=1, lr=1e-3, input_noise=0.1),
+                              replace(TINY, action_space="structured", epochs=1, lr=1e-3)],
+                             (other, data), 1e-6)):
+        group = train_group(cfgs, list(sets), verbose=False, names=["a", "b"])
+        for c, d, g in zip(cfgs, sets, group):
+            one = T.train_many(c, d, verbose=False)
+            assert g.config == c and g.epoch == one.epoch == c.epochs
+            assert jax.tree.map(np.shape, g.variables) == jax.tree.map(np.shape, one.variables)
+            for name, diff in _leaf_diffs(g.variables, one.variables).items():
+                bias = name == "['params']['out']['bias']"  # the L1 bias, as above
+                assert diff < (c.lr if bias else tol), (c.network, name, diff)
+            np.testing.assert_allclose(g.curves["test_loss"], one.curves["test_loss"],
+                                       rtol=1e-3)
+            np.testing.assert_allclose(g.curves["train_loss"], one.curves["train_loss"],
+                                       rtol=1e-3)
+        # the two members differ: the grouping did not give one member's data to both
+        first = [np.asarray(g.variables["params"]["dense_0"]["kernel"]) for g in group]
+        assert np.abs(first[0] - first[1]).max() > 1e-3
+
+
+def test_group_resumes_from_the_latest_common_epoch(data, configs, tmp_path):
+    """A group stopped while saving its members leaves one an epoch ahead: the group
+    resumes all from the epoch every member holds and ends as one uninterrupted run."""
+    dirs = [tmp_path / s for s in SPACES[:2]]
+    cfgs = [replace(c, epochs=3) for c in configs[:2]]
+    train_group(cfgs, data, dirs, stop_after=1, verbose=False)
+    T.train_many(cfgs[0], data, (cfgs[0].seed,), dirs[0], stop_after=1, verbose=False)
+    assert T.saved_epochs(dirs[0]) == [1, 2] and T.saved_epochs(dirs[1]) == [1]
+    resumed = train_group(cfgs, data, dirs, verbose=False)
+    whole = train_group(cfgs, data, verbose=False)
+    for r, w in zip(resumed, whole):
+        assert r.epoch == 3 and max(_leaf_diffs(r.variables, w.variables).values()) == 0.0
+        assert len(r.curves["test_loss"]) == 3
+
+
 def test_group_refuses_what_it_cannot_share(data, configs):
-    with pytest.raises(ValueError, match="differ only in action_space"):
-        train_group([configs[0], replace(configs[1], input_noise=0.5)], data)
-    with pytest.raises(ValueError, match="one configuration per action space"):
+    with pytest.raises(ValueError, match="may differ only in"):
+        train_group([configs[0], replace(configs[1], n_hist=5)], data)
+    with pytest.raises(ValueError, match="may differ only in"):
+        train_group([configs[0], replace(configs[1], epochs=7)], data)
+    with pytest.raises(ValueError, match="would be the same network"):
         train_group([configs[0], configs[0]], data)
-    with pytest.raises(ValueError, match="trains policies"):
+    with pytest.raises(ValueError, match="networks of one kind"):
         train_group([replace(configs[0], network="estimator"), configs[1]], data)
     with pytest.raises(ValueError, match="two or more"):
         train_group(configs[:1], data)
+    with pytest.raises(ValueError, match="2 datasets / 3 groups for 3 configurations"):
+        train_group(configs, [data, data])
+    with pytest.raises(ValueError, match="share a run directory"):
+        train_group(configs[:2], data, ["same", "same"])
