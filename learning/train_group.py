@@ -75,7 +75,7 @@ def _pad_out(tree, width: int):
     columns to width: params, or Adam's moments of them."""
     def pad(path, a):
         if len(path) >= 2 and getattr(path[-2], "key", None) == "out":
-            return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])
+            return _pad_cols(a, width)
         return a
     return jax.tree_util.tree_map_with_path(pad, tree)
 
@@ -113,18 +113,25 @@ def _batches_fn(n: int, b: int):
     return jax.jit(lambda seed, e: T.epoch_batches(seed, e, n, b))
 
 
-def _epoch_batches(seed: int, epoch: int, counts, b: int):
-    """Each member's epoch_batches for its own sample count, padded with invalid steps to
-    the longest: (batches (M, nb, b), keys (M, nb, 2), valid (M, nb))."""
-    nb = max(n // b for n in counts)
-    out = [_batches_fn(int(n), b)(seed, epoch) for n in counts]
-    pad = lambda a: jnp.pad(a, [(0, nb - a.shape[0])] + [(0, 0)] * (a.ndim - 1))  # noqa: E731
-    valid = jnp.stack([jnp.arange(nb) < n // b for n in counts])
-    return (jnp.stack([pad(x) for x, _ in out]), jnp.stack([pad(k) for _, k in out]), valid)
-
-
 def _pad_rows(a, n: int):
+    """a's leading axis padded with zeros to n."""
     return jnp.pad(a, [(0, n - a.shape[0])] + [(0, 0)] * (a.ndim - 1))
+
+
+def _pad_cols(a, width: int):
+    """a's last axis padded with zeros to width."""
+    return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])
+
+
+def _epoch_batches(seed: int, epoch: int, counts, b: int):
+    """Each member's epoch_batches for its own sample count (drawn once per distinct
+    count: the members of one dataset share them), padded with invalid steps to the
+    longest: (batches (M, nb, b), keys (M, nb, 2), valid (M, nb))."""
+    nb = max(n // b for n in counts)
+    drawn = {n: _batches_fn(int(n), b)(seed, epoch) for n in set(counts)}
+    valid = jnp.stack([jnp.arange(nb) < n // b for n in counts])
+    return (jnp.stack([_pad_rows(drawn[n][0], nb) for n in counts]),
+            jnp.stack([_pad_rows(drawn[n][1], nb) for n in counts]), valid)
 
 
 def _test_chunks(data, width: int):
@@ -135,8 +142,8 @@ def _test_chunks(data, width: int):
              d.mask.reshape(-1)) for d in data]
     n = max(-(-x.shape[0] // c) * c for x, _, _ in flat)
     xs = jnp.stack([_pad_rows(x, n).reshape(-1, c, x.shape[-1]) for x, _, _ in flat])
-    ys = jnp.stack([_pad_rows(jnp.pad(y, ((0, 0), (0, width - y.shape[-1]))), n)
-                    .reshape(-1, c, width) for _, y, _ in flat])
+    ys = jnp.stack([_pad_rows(_pad_cols(y, width), n).reshape(-1, c, width)
+                    for _, y, _ in flat])
     rows = jnp.stack([jnp.pad(m, (0, n - m.shape[0])).reshape(-1, c) for _, _, m in flat])
     return xs, ys, rows
 
@@ -201,9 +208,8 @@ def train_group(configs, arrays, out_dirs=None, stop_after: int | None = None,
     width = max(widths)
     counts = [int(d.x_train.shape[0]) for d in data]
     n_max = max(counts)
-    pad_w = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])  # noqa: E731
     x_train = jnp.stack([_pad_rows(d.x_train, n_max) for d in data])
-    y_train = jnp.stack([_pad_rows(pad_w(d.y_train), n_max) for d in data])
+    y_train = jnp.stack([_pad_rows(_pad_cols(d.y_train, width), n_max) for d in data])
     x_test, y_test, rows = _test_chunks(data, width)
     cols = jnp.stack([(jnp.arange(width) < w).astype(jnp.float32) for w in widths])
     padded = cfg0.network == "policy"  # (the others' widths are equal: _check)
