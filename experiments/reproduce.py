@@ -136,6 +136,7 @@ class Scale:
     push_after: float
     timing_calls: int
     unroll: int = 1  # training scan unroll (speed only)
+    checkpoint_every: int = 10  # epochs between a network's checkpoints (resume points)
     # DAgger (stage dagger): rounds, kept mixed rollouts per round, fine-tune epochs per
     # round, rollouts per collection call, expert's share of the torque
     dagger_rounds: int = 3
@@ -151,7 +152,7 @@ class Scale:
 PAPER = Scale(samples={"trot": 264_450, "jump": 266_350, "bound": 220_500}, collect_batch=104,
               episode_s=3.0, epochs=500, batch_size=64, eval_episodes=100, eval_seconds=10.0,
               push_episodes=1, push_iters=6, push_time=2.0, push_after=2.0, timing_calls=1000,
-              unroll=8)
+              unroll=8, checkpoint_every=50)
 QUICK = Scale(samples={"trot": 9_000, "jump": 9_000, "bound": 9_000}, collect_batch=4,
               episode_s=1.5, epochs=4, batch_size=64, eval_episodes=4, eval_seconds=1.5,
               push_episodes=1, push_iters=3, push_time=0.5, push_after=0.5, timing_calls=200,
@@ -228,6 +229,12 @@ def parse(argv=None) -> argparse.Namespace:
                    help="every network also keeps batch-norm statistics over its whole "
                         "training split, used from then on (learning.cli train --precise-bn; "
                         "not in the paper)")
+    p.add_argument("--batched-eval", default="auto", choices=["auto", "on", "off"],
+                   help="the evaluation's learned controllers as one batched rollout "
+                        "(learning.evaluate.run_mixed) and the push search's forces as one "
+                        "batch (learning.push method grid) instead of one rollout each "
+                        "(bisection); auto: on with a GPU, where a larger batch costs little "
+                        "more time, off on a CPU, where it costs as much")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -274,6 +281,7 @@ class Run:
         self.precise_bn = bool(args.precise_bn)
         self.phase_encoding = str(args.phase_encoding)
         self.policy_phase_encoding = str(args.policy_phase_encoding)
+        self._batched_eval = str(getattr(args, "batched_eval", "auto"))
         for g in self.gaits:
             from centroidal.gaits import get_gait
 
@@ -282,6 +290,14 @@ class Run:
             raise ValueError("--group-gaits trains the gaits' networks together: give them "
                              "the same --epochs, got " +
                              ", ".join(f"{g} {self.epochs(g)}" for g in self.gaits))
+
+    def batched_eval(self) -> bool:
+        """--batched-eval: whether the evaluation and push stages batch their rollouts."""
+        if self._batched_eval == "auto":
+            from learning.evaluate import mixed_by_default
+
+            return mixed_by_default()
+        return self._batched_eval == "on"
 
     def gait_dir(self, gait: str) -> Path:
         return self.work / gait
@@ -336,6 +352,7 @@ class Run:
         s = self.scale
         return train.TrainConfig(network=network, action_space=space, epochs=self.epochs(gait),
                                  batch_size=s.batch_size, seed=self.seed, unroll=s.unroll,
+                                 checkpoint_every=s.checkpoint_every,
                                  input_noise=self.noise(network, gait),
                                  vector_floor=self.vector_floor(network, gait),
                                  lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
@@ -624,8 +641,9 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     ctrls = _controllers(run, env, gait)
     cfg = _eval_config(run, gait)
     t0 = time.perf_counter()
+    mixed = run.batched_eval()  # the learned controllers as one batch (default: on a GPU)
     res = evaluate(env, {f"{a}/{i}": c for (a, i), c in ctrls.items()}, cfg,
-                   points=_points(run, env, gait), progress=log)
+                   points=_points(run, env, gait), progress=log, mixed=mixed)
     dev = device_name()
     rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
                  seconds=cfg.seconds, **res["expert"])]
@@ -653,7 +671,8 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     (run.gait_dir(gait) / "velocity_traces.json").write_text(json.dumps(
         dict(command=float(cfg.velocity), traces=traces)))
     videos = _videos(run, env, gait, res)
-    return dict(seconds=time.perf_counter() - t0, rows=rows, episodes=episodes, videos=videos)
+    return dict(seconds=time.perf_counter() - t0, rows=rows, episodes=episodes, videos=videos,
+                mixed=mixed)
 
 
 # a failing policy to show, first of these with a failed episode
@@ -752,8 +771,11 @@ def stage_push(run: Run, gait: str) -> dict:
     s = run.scale
     env = SoloEnv()
     cfg = _eval_config(run, gait)
+    # batched (default on a GPU): every force of the search at once, the same answer where
+    # survival is monotone in the force; else bisection (a CPU: a batch's work grows with
+    # its size)
     pcfg = PU.PushConfig(episodes=s.push_episodes, iters=s.push_iters, push_time=s.push_time,
-                         after=s.push_after)
+                         after=s.push_after, method="grid" if run.batched_eval() else "bisect")
     starts = E.perturbed_starts(env, _points(run, env, gait), replace(
         cfg, episodes=pcfg.episodes))
     ctrl = _controllers(run, env, gait)[("pd", "estimator")]
@@ -768,7 +790,7 @@ def stage_push(run: Run, gait: str) -> dict:
                              direction_deg=float(deg),
                              max_impulse_ns=float(r["max_impulse_ns"][i]),
                              verified_fraction=float(r["verified_fraction"][i]),
-                             episodes=pcfg.episodes, iters=pcfg.iters))
+                             episodes=pcfg.episodes, iters=pcfg.iters, method=pcfg.method))
     return dict(seconds=time.perf_counter() - t0, rows=rows)
 
 
@@ -869,6 +891,13 @@ def main(argv=None) -> None:
     if args.train_procs > 1:  # leave the GPU's memory to the training processes
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     run = Run(args)
+    import jax
+
+    # on a GPU, compiled programs kept in the work directory: a resumed run (after a time
+    # limit, in a new process) skips the compiles of the stages it redoes. Not on a CPU:
+    # jaxlib 0.9 crashes reloading a large cached CPU executable (tests/conftest.py)
+    if jax.default_backend() != "cpu" and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str((run.work / "jax_cache").resolve()))
     from experiments.results_io import device_name
 
     dev = device_name()

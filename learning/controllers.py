@@ -211,6 +211,50 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
 
 
 @struct.dataclass
+class Mixed:
+    """Several controllers of one environment and gait period in one rollout: every
+    member acts on every step (each with its own carry), and the episode applies the
+    torque of member `index` (a value: the batch gives each episode its own, through
+    the starts' "member" key, see batched_rollout). The episode's physics, measurement
+    noise and failure flag are those of a rollout of that member alone; the other
+    members' actions are computed and dropped. On a GPU the batch of M N episodes takes
+    about the time of N, where M separate rollouts take M times as long (and M
+    compiles); on a CPU the work grows with the batch, so it saves only the compiles.
+    Build with mixed()."""
+
+    members: tuple  # Controllers (pytree)
+    index: jax.Array | int = 0  # which member's torque this episode applies
+
+    @property
+    def env(self) -> SoloEnv:
+        return self.members[0].env
+
+    @property
+    def period(self) -> float:
+        return self.members[0].period
+
+    def init(self, env_state, phase):
+        return tuple(m.init(env_state, phase) for m in self.members)
+
+    def act(self, carry, env_state, meas, phase):
+        out = [m.act(c, env_state, meas, phase) for m, c in zip(self.members, carry)]
+        tau = jnp.stack([o[0] for o in out])[self.index]
+        return tau, tuple(o[1] for o in out)
+
+
+def mixed(controllers) -> Mixed:
+    """A Mixed controller of `controllers` (a sequence; episode member i applies the
+    i-th's torques). They must share the environment and the gait period."""
+    ms = tuple(controllers)
+    if not ms or not all(isinstance(m, Controller) for m in ms):
+        raise ValueError("mixed() needs one or more Controllers")
+    if any(m.env is not ms[0].env for m in ms) or len({m.period for m in ms}) > 1:
+        raise ValueError("mixed(): the controllers must share one environment and one "
+                         "gait period (one gait's controllers)")
+    return Mixed(ms)
+
+
+@struct.dataclass
 class Log:
     """Every log_every ms after the step, leading axis (S,) (and (B,) when batched)."""
 
@@ -280,16 +324,19 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
     """Jitted f(ctrl, starts) -> (Log (B, S, ...), records (B, n_steps, ...)) over B
     episodes, sharded over mesh (default: all local devices; B must divide evenly).
     starts: dict key (B, 2) uint32, q (B, 19), v (B, 18), t0 (B,), wrench (B, 6),
-    t_push (B,), tau0 (B, 12). Cached: the same arguments give the same compiled function, and
+    t_push (B,), tau0 (B, 12), and with a Mixed controller member (B,) int32, the member
+    each episode applies. Cached: the same arguments give the same compiled function, and
     another controller of the same kind and sizes (other weights) does not recompile."""
     mesh = parallel.batch_mesh() if mesh is None else mesh
 
     def one(ctrl, st):
+        if isinstance(ctrl, Mixed):  # each episode's member, from its start
+            ctrl = ctrl.replace(index=st["member"])
         _, log, recs = rollout(ctrl, start_from(env, st), n_steps, log_every, record)
         return log, recs
 
     return _sharded_with_replicated_first(jax.vmap(one, in_axes=(None, 0)), mesh)
 
 
-__all__ = ["Controller", "KINDS", "Log", "batched_rollout", "make_controller", "n_hist_of",
-           "START_KEYS", "rollout", "start_from", "start_state", "with_estimated", "with_gains"]
+__all__ = ["Controller", "KINDS", "Log", "Mixed", "batched_rollout", "make_controller", "mixed",
+           "n_hist_of", "START_KEYS", "rollout", "start_from", "start_state", "with_estimated", "with_gains"]

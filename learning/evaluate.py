@@ -14,7 +14,8 @@ the heading (world velocity rotated by the base yaw).
       and velocity_error_expert |v_forward - v_forward of the expert from the same
       start| are averaged over the successful episodes (both successful for the latter).
 Push recovery and compute time are in learning.push. `evaluate` is the top-level
-entry (it jits, through controllers.batched_rollout and expert_rollout).
+entry (it jits, through controllers.batched_rollout and expert_rollout); on a GPU it
+runs the learned controllers as one batch (run_mixed), on a CPU one after another.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from centroidal import mpc as MPC
 from centroidal.gaits import KNOT_DT, get_gait
 from learning import collect
 from learning import perturb as P
-from learning.controllers import START_KEYS, Controller, Log, batched_rollout, start_from
+from learning.controllers import (START_KEYS, Controller, Log, batched_rollout, mixed,
+                                  start_from)
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv, quat_yaw
 
@@ -137,6 +139,32 @@ def run_controller(ctrl: Controller, starts: dict, seconds: float, log_every: in
     return log if record is None else (log, recs)
 
 
+def run_mixed(controllers: dict[str, Controller], starts: dict, seconds: float,
+              log_every: int = 10, mesh=None) -> dict[str, Log]:
+    """{name: Log (N, S, ...)} of every controller from the same N starts, as one batched
+    rollout of M N episodes (controllers.Mixed: member m's episodes are rows m N to
+    (m + 1) N - 1), one compile for all. The same episodes as run_controller of each
+    (float rounding aside); what differs is the cost (see controllers.Mixed)."""
+    names = list(controllers)
+    ctrl = mixed(controllers[n] for n in names)
+    mesh = parallel.batch_mesh() if mesh is None else mesh
+    n = len(starts["t0"])
+    parallel.check_divisible(n, mesh)
+    tiled = {k: np.concatenate([np.asarray(starts[k])] * len(names)) for k in START_KEYS}
+    tiled["member"] = np.repeat(np.arange(len(names), dtype=np.int32), n)
+    fn = batched_rollout(ctrl.env, int(round(seconds / ctrl.env.dt)), log_every, mesh)
+    log, _ = jax.device_get(fn(ctrl, parallel.shard_batch(
+        {k: jnp.asarray(a) for k, a in tiled.items()}, mesh)))
+    return {name: jax.tree.map(lambda a, m=m: a[m * n:(m + 1) * n], log)
+            for m, name in enumerate(names)}
+
+
+def mixed_by_default() -> bool:
+    """Whether evaluate batches the learned controllers together when not told: on an
+    accelerator, where a larger batch costs little more time (not on a CPU)."""
+    return jax.default_backend() != "cpu"
+
+
 @functools.lru_cache(maxsize=8)
 def expert_rollout(expert: MPC.Expert, n_replans: int, log_every: int = 10, mesh=None):
     """Jitted, sharded f(starts, command (N, 3)) -> Log (N, S, ...) of the expert
@@ -223,13 +251,18 @@ def episode_rows(metrics: dict, starts: dict) -> list[dict]:
 
 def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
              points: dict | None = None, with_expert: bool = True, mesh=None,
-             progress=print, record=None) -> dict:
+             progress=print, record=None, mixed: bool | None = None) -> dict:
     """Run every controller (name -> Controller) and, if with_expert, the expert from
-    the same starts. Returns {"starts", "expert": summary | None, name: summary, ...,
+    the same starts. mixed: the controllers as one batched rollout (run_mixed; default
+    mixed_by_default(): on a GPU), not one rollout each; not with record. Returns {"starts", "expert": summary | None, name: summary, ...,
     "metrics": {name: episode_metrics}, "logs": {name: Log}, "records": {name: ...}}.
     points: nominal start points (default nominal_points(env, cfg.gait)); record: see
     controllers.rollout (records of the learned controllers)."""
     cfg = cfg.resolved()
+    mixed = (mixed_by_default() and record is None) if mixed is None else bool(mixed)
+    if mixed and record is not None:
+        raise ValueError("evaluate: records come from one rollout per controller: "
+                         "leave mixed off (or None) with record")
     mesh = parallel.batch_mesh() if mesh is None else mesh
     parallel.check_divisible(cfg.episodes, mesh)
     for name, c in controllers.items():
@@ -248,9 +281,16 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
         metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         out["expert"] = summarize(metrics["expert"], starts["valid"])
         progress(f"[eval] expert: {out['expert']}")
+    if mixed and controllers:
+        progress(f"[eval] {', '.join(controllers)} as one batch: {len(controllers)} x "
+                 f"{cfg.episodes} episodes x {cfg.seconds} s")
+        logs = run_mixed(controllers, starts, cfg.seconds, cfg.log_every, mesh)
     for name, c in controllers.items():
-        progress(f"[eval] {name}: {cfg.episodes} episodes x {cfg.seconds} s")
-        log = run_controller(c, starts, cfg.seconds, cfg.log_every, mesh, record)
+        if mixed:
+            log = logs[name]
+        else:
+            progress(f"[eval] {name}: {cfg.episodes} episodes x {cfg.seconds} s")
+            log = run_controller(c, starts, cfg.seconds, cfg.log_every, mesh, record)
         if record is not None:
             log, out["records"][name] = log
         out["logs"][name] = log
@@ -262,5 +302,5 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
 
 
 __all__ = ["EvalConfig", "episode_metrics", "episode_rows", "evaluate", "expert_for",
-           "expert_rollout", "nominal_points", "perturbed_starts", "run_controller",
-           "run_expert", "summarize"]
+           "expert_rollout", "mixed_by_default", "nominal_points", "perturbed_starts",
+           "run_controller", "run_expert", "run_mixed", "summarize"]

@@ -11,6 +11,12 @@ impulse F dt [N s]; a rollout survives if no SoloEnv.failure happens in
 The result per row is the final lo (the largest force found survivable, to within
 (hi - lo) / 2^iters) and `verified` (some iteration survived; if none did, lo stays at
 the bottom of the range and means "500 N or less, or a fall without the push").
+method "grid" (for a GPU) finds the same forces in one batched rollout instead of
+`iters` in sequence: the L = 2^iters - 1 forces lo + j (hi - lo) / 2^iters (j = 1..L)
+that bisection can test, all at once (B L rows, row l B + b the level l + 1 of row b);
+the result is the largest level below which every level survived (lo if the first
+fell). Where survival is monotone in the force this is bisection's answer; where it is
+not, it is the lower (a survived level above a fall does not count).
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ import numpy as np
 from learning import evaluate as E
 
 
+METHODS = ("bisect", "grid")
+
+
 @dataclass(frozen=True)
 class PushConfig:
     directions: int = 8
@@ -31,11 +40,17 @@ class PushConfig:
     after: float = 2.0  # s the robot must survive after the push
     force_range: tuple[float, float] = (500.0, 3000.0)  # N
     iters: int = 6  # resolution 2500 / 2^6 = 39 N (0.04 N s)
+    method: str = "bisect"  # or "grid": the same forces in one batch (module docstring)
 
     def validate(self) -> PushConfig:
         lo, hi = self.force_range
         if self.directions < 1 or self.episodes < 1 or self.iters < 1:
             raise ValueError("PushConfig needs directions, episodes, iters >= 1")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown push search method {self.method!r}; one of {METHODS}")
+        if self.method == "grid" and self.iters > 10:
+            raise ValueError(f"method 'grid' runs 2^iters - 1 forces at once: iters <= 10, "
+                             f"got {self.iters}")
         if not 0 <= lo < hi:
             raise ValueError(f"force_range must be 0 <= lo < hi, got {self.force_range}")
         if not (self.push_time > 0 and self.after > 0):
@@ -67,6 +82,22 @@ def bisect(survive: Callable[[np.ndarray], np.ndarray], n: int, lo: float, hi: f
     return lo, hi, verified
 
 
+def grid(survive: Callable[[np.ndarray], np.ndarray], n: int, lo: float, hi: float,
+         iters: int):
+    """bisect's search as one call: survive(force (L n,)) -> (L n,) bool over the
+    L = 2^iters - 1 levels lo + j (hi - lo) / 2^iters, j = 1..L (level-major: entry
+    l n + i is row i at level l + 1). Returns (lo (n,), hi (n,), verified (n,)) as bisect:
+    lo the highest level with it and every level below survived, hi the next one."""
+    g = 2 ** iters
+    levels = lo + (hi - lo) * np.arange(g + 1) / g  # [lo, L levels, hi]
+    ok = np.asarray(survive(np.repeat(levels[1:-1], n)), bool)
+    if ok.shape != ((g - 1) * n,):
+        raise ValueError(f"survive must return ({(g - 1) * n},) bools, got {ok.shape}")
+    ok = ok.reshape(g - 1, n)
+    j = np.cumprod(ok, axis=0).sum(0)  # leading survived levels
+    return levels[j], levels[j + 1], j > 0
+
+
 def push_starts(starts: dict, cfg: PushConfig) -> dict:
     """The first E starts, tiled over the D directions (B = D E rows, numpy), with
     t_push set and the unit push direction (B, 2) in the world frame."""
@@ -95,17 +126,30 @@ def push_recovery(run: Callable[[dict], object], starts: dict, cfg: PushConfig,
     (mean over the E episodes), min_impulse_ns (D,), verified_fraction (D,)."""
     cfg.validate()
     rows = push_starts(starts, cfg)
-    it = iter(range(cfg.iters))
+    n = len(rows["t0"])
+    if cfg.method == "grid":
+        levels = 2 ** cfg.iters - 1
+        tiled = {k: np.concatenate([a] * levels) for k, a in rows.items()}
 
-    def survive(force):
-        i = next(it)
-        log = run(with_force(rows, force))
-        ok = ~np.asarray(log.failed)[:, -1]
-        if progress is not None:
-            progress(f"[push] iteration {i + 1}/{cfg.iters}: {ok.mean():.0%} survive")
-        return ok
+        def survive(force):
+            ok = ~np.asarray(run(with_force(tiled, force)).failed)[:, -1]
+            if progress is not None:
+                progress(f"[push] {levels} forces x {n} rows in one batch: "
+                         f"{ok.mean():.0%} survive")
+            return ok
 
-    lo, _, verified = bisect(survive, len(rows["t0"]), *cfg.force_range, cfg.iters)
+        lo, _, verified = grid(survive, n, *cfg.force_range, cfg.iters)
+    else:
+        it = iter(range(cfg.iters))
+
+        def survive(force):
+            i = next(it)
+            ok = ~np.asarray(run(with_force(rows, force)).failed)[:, -1]
+            if progress is not None:
+                progress(f"[push] iteration {i + 1}/{cfg.iters}: {ok.mean():.0%} survive")
+            return ok
+
+        lo, _, verified = bisect(survive, n, *cfg.force_range, cfg.iters)
     imp = (lo * dt).reshape(cfg.directions, cfg.episodes)
     return dict(force_n=lo, verified=verified, direction_deg=cfg.angles_deg(),
                 max_impulse_ns=imp.mean(1), min_impulse_ns=imp.min(1),
@@ -122,5 +166,5 @@ def expert_runner(expert, command, cfg: PushConfig, log_every: int = 10, mesh=No
     return lambda rows: E.run_expert(expert, rows, cfg.seconds, command, log_every, mesh)
 
 
-__all__ = ["PushConfig", "bisect", "controller_runner", "expert_runner", "push_recovery",
-           "push_starts", "with_force"]
+__all__ = ["METHODS", "PushConfig", "bisect", "controller_runner", "expert_runner", "grid",
+           "push_recovery", "push_starts", "with_force"]

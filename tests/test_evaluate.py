@@ -72,6 +72,32 @@ def shared(env, points):
                 out=(res["logs"]["est"], res["records"]["est"]))
 
 
+def test_mixed_batch_equals_one_rollout_per_controller(shared):
+    """Two hold-pose PD controllers (other gains: other motions) as one batch give each
+    its own episodes, those of one rollout each (the graphs differ, so float rounding
+    does; the robots stand, so it does not grow as in a fall); mixing refuses
+    controllers of two gaits, and records."""
+    starts = shared["starts"]
+    hold = shared["ctrl"].replace(policy=predictor("policy", out_mean=shared["ctrl"].env.q0[7:],
+                                                   zero_out=True))
+    ctrls = {"soft": C.with_gains(hold, pd=actions.PDGains(2.0, 0.05)), "hold": hold}
+    logs = E.run_mixed(ctrls, starts, 0.3)
+    for name, c in ctrls.items():
+        one = shared["run"](c, starts)[0]
+        assert logs[name].q.shape == one.q.shape == (8, 30, 19)
+        np.testing.assert_allclose(logs[name].q, one.q, atol=1e-4)
+        np.testing.assert_allclose(logs[name].t, one.t, atol=1e-6)
+        np.testing.assert_array_equal(logs[name].failed, one.failed)
+    assert np.abs(logs["soft"].q - logs["hold"].q).max() > 1e-3  # each its own torques
+    bound = C.make_controller(hold.env, "bound", "estimator", "pd", policy=predictor("policy"),
+                              estimator=predictor("estimator"))
+    with pytest.raises(ValueError, match="one gait"):
+        C.mixed([hold, bound])
+    with pytest.raises(ValueError, match="mixed"):
+        E.evaluate(hold.env, ctrls, E.EvalConfig(episodes=8, seconds=0.3), points={},
+                   record=record, mixed=True)
+
+
 def test_closed_loop_history_equals_measurement_history(shared):
     log, rec = shared["out"]
     assert rec["meas"].shape == (8, N_STEPS, 30) and log.q.shape == (8, N_STEPS // 10, 19)
@@ -148,6 +174,53 @@ def test_bisection_finds_a_synthetic_threshold():
     assert lo[3] == 500.0 and not ok[3]  # below the range: unverified bottom
     assert hi[4] == 3000.0 and lo[4] == 3000.0 - res  # above: the top to the resolution
     assert ok[[0, 1, 2, 4]].all()
+
+
+def test_grid_search_equals_bisection_where_survival_is_monotone():
+    thr = np.array([700.0, 1234.0, 2999.0, 400.0, 3100.0, 1750.0])
+    calls = []
+
+    def survive(f):
+        calls.append(f.shape)
+        return f <= np.tile(thr, len(f) // len(thr))
+
+    for iters in (1, 3, 6):
+        want = PU.bisect(lambda f: f <= thr, 6, 500.0, 3000.0, iters)
+        calls.clear()
+        got = PU.grid(survive, 6, 500.0, 3000.0, iters)
+        assert calls == [((2 ** iters - 1) * 6,)]  # one call, every level at once
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+    # not monotone: a survived level above a fall does not count (the lower answer)
+    lo, hi, ok = PU.grid(lambda f: np.isin(f, [500 + 625.0, 500 + 1875.0]), 1, 500.0,
+                         3000.0, 2)
+    assert (lo[0], hi[0], ok[0]) == (1125.0, 1750.0, True)
+
+
+def test_push_recovery_grid_and_bisection_agree_on_a_synthetic_robot():
+    """push_recovery's rows and forces through both methods: a robot that survives pushes
+    up to a threshold that depends on the direction (the run sees the wrench)."""
+    starts = dict(t0=np.zeros(2, np.float32), yaw0=np.zeros(2, np.float32),
+                  wrench=np.zeros((2, 6), np.float32), t_push=np.full(2, np.inf, np.float32))
+    thr = 600.0 + 300.0 * np.arange(8)  # N, by direction 0, 45, ..., 315 deg
+
+    def run(rows):
+        f = rows["wrench"][:, :2]
+        ang = np.round(np.rad2deg(np.arctan2(f[:, 1], f[:, 0])) % 360 / 45).astype(int) % 8
+        failed = np.linalg.norm(f, axis=1) > thr[ang]
+        return C.Log(t=None, q=None, v=None, failed=np.repeat(failed[:, None], 3, 1))
+
+    out = {}
+    for method in PU.METHODS:
+        cfg = PU.PushConfig(episodes=2, iters=5, method=method)
+        out[method] = PU.push_recovery(run, starts, cfg, 1e-3)
+    for k in ("force_n", "verified", "max_impulse_ns", "verified_fraction"):
+        np.testing.assert_array_equal(out["grid"][k], out["bisect"][k])
+    step = 2500.0 / 2 ** 5
+    want = np.maximum(500.0, 500.0 + np.floor((thr - 500.0) / step) * step) * 1e-3
+    np.testing.assert_allclose(out["grid"]["max_impulse_ns"], want, atol=1e-9)
+    with pytest.raises(ValueError, match="search method"):
+        PU.PushConfig(method="random").validate()
 
 
 def test_push_search_and_push_is_one_ms_in_the_right_direction(shared, env):
