@@ -339,4 +339,5 @@ def batched_rollout(env: SoloEnv, n_steps: int, log_every: int = 10, mesh=None, 
 
 
 __all__ = ["Controller", "KINDS", "Log", "Mixed", "batched_rollout", "make_controller", "mixed",
-           "n_hist_of", "START_KEYS", "rollout", "start_from", "start_state", "with_estimated", "with_gains"]
+           "n_hist_of", "START_KEYS", "rollout", "start_from", "start_state", "with_estimated",
+           "with_gains"]

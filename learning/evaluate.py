@@ -32,8 +32,7 @@ from centroidal import mpc as MPC
 from centroidal.gaits import KNOT_DT, get_gait
 from learning import collect
 from learning import perturb as P
-from learning.controllers import (START_KEYS, Controller, Log, batched_rollout, mixed,
-                                  start_from)
+from learning.controllers import START_KEYS, Controller, Log, batched_rollout, mixed, start_from
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv, quat_yaw
 
@@ -254,7 +253,8 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
              progress=print, record=None, mixed: bool | None = None) -> dict:
     """Run every controller (name -> Controller) and, if with_expert, the expert from
     the same starts. mixed: the controllers as one batched rollout (run_mixed; default
-    mixed_by_default(): on a GPU), not one rollout each; not with record. Returns {"starts", "expert": summary | None, name: summary, ...,
+    mixed_by_default(): on a GPU), not one rollout each; not with record. Returns
+    {"starts", "expert": summary | None, name: summary, ...,
     "metrics": {name: episode_metrics}, "logs": {name: Log}, "records": {name: ...}}.
     points: nominal start points (default nominal_points(env, cfg.gait)); record: see
     controllers.rollout (records of the learned controllers)."""

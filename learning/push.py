@@ -28,7 +28,6 @@ import numpy as np
 
 from learning import evaluate as E
 
-
 METHODS = ("bisect", "grid")
 
 
