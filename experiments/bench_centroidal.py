@@ -18,7 +18,9 @@ batch, a GPU's is not), all in the same run and on the same problems (the steady
 is computed once per gait, at the first precision). Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
 matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
-iters_max, converged, compile_s} and a plot beside it.
+iters_max, converged, compile_s, cpu_runtime (CPU rows)} and a plot beside it.
+--cpu-runtime legacy runs XLA's older CPU runtime (mjx_solo.cpu_runtime): faster for
+a single solve.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # quiet XLA cache-loader log
 def KEY(r: dict) -> tuple:
     """The setting a row measured: a run leaves this device's rows of other settings
     (bench_all's centroidal, then its compaction tuning). Rows from before a field: the
-    device's default precision, plain vmap, the one chunk size there was. Settings that
+    device's default precision, plain vmap, the one chunk size there was, the thunk CPU
+    runtime. Settings that
     ran the same program share a key, so a new row replaces its older twin: a CPU
     computes full float32 at any precision, and a batch under COMPACT_MIN_BATCH or with
     compaction off runs plain vmap whatever its lockstep and chunk fields say."""
@@ -43,7 +46,7 @@ def KEY(r: dict) -> tuple:
     lock, chunk = _compaction_fields(r)
     if _plain_vmap(lock, CentroidalConfig.max_iters, r["batch"]):  # the bench keeps max_iters
         lock, chunk = 0, None
-    return r["gait"], r["batch"], r["warm"], prec, lock, chunk
+    return r["gait"], r["batch"], r["warm"], prec, lock, chunk, r.get("cpu_runtime", "thunk")
 
 
 def _compaction_fields(r: dict) -> tuple[int, float]:
@@ -92,12 +95,19 @@ def parse() -> argparse.Namespace:
                    help="also time the batches >= 4096 with lockstep_iters L and "
                         "straggler_chunk F (e.g. 40:0.125), at the first precision")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--cpu-runtime", default=None, choices=["thunk", "legacy"],
+                   help="XLA's CPU runtime (mjx_solo.cpu_runtime; default: the process's, "
+                        "thunk unless XLA_FLAGS says otherwise); recorded in the CPU rows")
     p.add_argument("--no-write", action="store_true")
     return p.parse_args()
 
 
 def main() -> None:
     args = parse()
+    from mjx_solo import cpu_runtime
+
+    if args.cpu_runtime is not None:
+        cpu_runtime.select(args.cpu_runtime)
     import jax
 
     jax.config.update("jax_num_cpu_devices", args.cpu_devices)
@@ -168,7 +178,8 @@ def main() -> None:
                              "iters_mean": round(float(it.mean()), 2),
                              "iters_max": int(it.max()),
                              "converged": round(float(np.asarray(out.converged).mean()), 4),
-                             "compile_s": round(compile_s, 2), "n_devices": n_use})
+                             "compile_s": round(compile_s, 2), "n_devices": n_use,
+                             **({} if gpu else {"cpu_runtime": cpu_runtime.current()})})
                 print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
                       f"{prec} {_variant(cfg, b)}", flush=True)
@@ -215,14 +226,14 @@ def plot(path) -> None:
 
     def key(r):  # one line per device and setting; batches under compaction's minimum
         #         join the line of their run's setting
-        g, _, warm, prec, _, _ = KEY(r)
-        return (r["device"], g, warm, prec, *_compaction_fields(r))
+        g, _, warm, prec, _, _, rt = KEY(r)
+        return (r["device"], g, warm, prec, *_compaction_fields(r), rt)
 
-    def how(lock, chunk):
+    def how(lock, chunk, runtime):
+        rt = "" if runtime == "thunk" else f", {runtime} CPU runtime"
         if not lock:
-            return ", plain vmap"
-        return "" if (lock, chunk) == base else \
-            f", lockstep {lock} / {chunk:g}"
+            return ", plain vmap" + rt
+        return ("" if (lock, chunk) == base else f", lockstep {lock} / {chunk:g}") + rt
 
     for k in sorted({key(r) for r in rows}):
         rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])

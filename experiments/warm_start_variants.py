@@ -17,7 +17,16 @@ replan of 4..9 from one of:
   adjoint_all  every dynamics multiplier so recomputed (exact at an optimum)
   cold         the cold start (reference, gravity shared by the stance feet)
 
-and prints the mean iterations to the library's stopping rule. It also gives, per
+and prints the mean iterations to the library's stopping rule. With --steady R it also
+follows R replans of a trot at 0.5 m/s and averages replans 20..R-1, where the robot
+moves at the command and consecutive references differ by 0.2 mm: the cold and the
+shifted start there (and with the previous penalty factor carried), and each converged
+solution solved again on its own problem (iterations reset), once with its penalty
+factor (a fixed point: one iteration) and once at factor 1 as a warm start restarts:
+what a shifted start costs beyond those comes from what the shift changes (a new last
+interval; the costates, which sum the gradients of every later knot, move all along the
+horizon).
+It also gives, per
 replan, the largest distance (max over intervals of the per-interval norm) of the
 shifted and of zero multipliers from those of a solution of the same problem converged 100x
 tighter (tolerances 1e-5 and 1e-4). Rows go to experiments/results/warm_start_variants.json.
@@ -38,6 +47,8 @@ def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gaits", nargs="+", default=["trot", "jump"], choices=list(SPEED))
     p.add_argument("--replans", type=int, default=10, help="replans; the first 4 are left out")
+    p.add_argument("--steady", type=int, default=60,
+                   help="replans of the steady-trot section (0: none)")
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
 
@@ -136,8 +147,73 @@ def main(argv=None) -> None:
                   f"{d['shifted']:.1f}, zero {d['zero']:.1f}")
         rows.append({"device": device_name(), "gait": name, "start": "multiplier_distance",
                      "replans": dist, "seconds": round(time.perf_counter() - t0, 1)})
+    if args.steady > 20:
+        rows += steady_trot(args.steady)
     if not args.no_write:
         print("wrote", write_results("warm_start_variants", rows))
+
+
+def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dict]:
+    """Rows of the --steady section (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import admm, ocp, scenarios
+    from centroidal.gaits import get_gait
+    from experiments.results_io import device_name
+
+    cfg = ocp.default_config("trot")
+    solve = jax.jit(lambda p, init: admm.solve(p, cfg, init))
+
+    def carried(problem, prev):  # the shifted start at the previous penalty factor
+        w, k = admm.warm_start(problem, prev), prev.rho_factor
+        return w.replace(P=w.P / k, U=w.U / k, rho_factor=k)
+
+    t0 = time.perf_counter()
+    probs, sols = scenarios.follow_plans(get_gait("trot"), cfg, [speed, 0.0, 0.0], n_replans,
+                                         lambda p, prev: solve(p, None if prev is None
+                                                               else admm.warm_start(p, prev)))
+    ks = range(first, n_replans)
+    iters = {
+        "steady_cold": [int(solve(probs[k], None).iters) for k in ks],
+        "steady_shifted": [int(sols[k].iters) for k in ks],  # the warm-started replans
+        "steady_carry_rho": [int(solve(probs[k], carried(probs[k], sols[k - 1])).iters)
+                             for k in ks],
+        "steady_same_problem": [int(solve(probs[k], admm._fresh(
+            probs[k], sols[k].x, sols[k].f, sols[k].P, sols[k].U,
+            sols[k].rho_factor).replace(z=sols[k].z)).iters) for k in ks],
+        "steady_same_problem_rho_reset": [int(solve(probs[k], admm._fresh(
+            probs[k], sols[k].x, sols[k].f, sols[k].P * sols[k].rho_factor,
+            sols[k].U * sols[k].rho_factor).replace(z=sols[k].z)).iters) for k in ks]}
+    # the shifted multipliers' distance to the new ones, against the new ones' size
+    dist, size = [], []
+    for k in ks:
+        w = admm.warm_start(probs[k], sols[k - 1])
+        lam = admm._rho_rows(cfg, sols[k].rho_factor) * sols[k].P
+        dist.append(float(jnp.linalg.norm(admm._rho_rows(cfg, 1.0) * w.P - lam, axis=1).mean()))
+        size.append(float(jnp.linalg.norm(lam, axis=1).mean()))
+    dref = float(np.mean([np.abs(np.asarray(probs[k].x_ref[1:]) -
+                                 np.asarray(probs[k + 1].x_ref[:-1])).max()
+                          for k in range(first, n_replans - 1)]))
+    cold = np.mean(iters["steady_cold"])
+    rows = []
+    for v, it in iters.items():
+        m = float(np.mean(it))
+        rows.append({"device": device_name(), "gait": "trot", "start": v, "speed": speed,
+                     "replans": f"{first}..{n_replans - 1}", "iters": it,
+                     "iters_mean": round(m, 2), "ratio_to_cold": round(m / cold, 3)})
+        print(f" trot {v:>20} replans {first}..{n_replans - 1}: mean {m:.2f}, "
+              f"x cold {m / cold:.2f}")
+    rows.append({"device": device_name(), "gait": "trot", "start": "steady_multipliers",
+                 "speed": speed, "shifted_distance_mean": round(float(np.mean(dist)), 2),
+                 "multiplier_norm_mean": round(float(np.mean(size)), 2),
+                 "reference_shift_m": round(dref, 5),
+                 "seconds": round(time.perf_counter() - t0, 1)})
+    print(f" trot steady: shifted multipliers {np.mean(dist):.1f} from the new ones (their "
+          f"norm {np.mean(size):.1f}, per interval, means); consecutive references "
+          f"{dref * 1000:.2f} mm apart")
+    return rows
 
 
 if __name__ == "__main__":
