@@ -234,7 +234,8 @@ def parse(argv=None) -> argparse.Namespace:
                         "(learning.evaluate.run_mixed) and the push search's forces as one "
                         "batch (learning.push method grid) instead of one rollout each "
                         "(bisection); auto: on with a GPU, where a larger batch costs little "
-                        "more time, off on a CPU, where it costs as much")
+                        "more time, and with --quick, where compiles cost more than the "
+                        "rollouts; off on a CPU at paper scale")
     a = p.parse_args(argv)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
@@ -292,11 +293,14 @@ class Run:
                              ", ".join(f"{g} {self.epochs(g)}" for g in self.gaits))
 
     def batched_eval(self) -> bool:
-        """--batched-eval: whether the evaluation and push stages batch their rollouts."""
+        """--batched-eval: whether the evaluation and push stages batch their rollouts
+        (auto: on a GPU, and at the quick scale, whose tiny rollouts cost less than their
+        compiles: on the 2-core CPU the seven controllers took 41 s as one batch against
+        about 30 s each one by one)."""
         if self._batched_eval == "auto":
             from learning.evaluate import mixed_by_default
 
-            return mixed_by_default()
+            return self.quick or mixed_by_default()
         return self._batched_eval == "on"
 
     def gait_dir(self, gait: str) -> Path:
