@@ -295,8 +295,8 @@ class Run:
     def batched_eval(self) -> bool:
         """--batched-eval: whether the evaluation and push stages batch their rollouts
         (auto: on a GPU, and at the quick scale, whose tiny rollouts cost less than their
-        compiles: on the 2-core CPU the seven controllers took 41 s as one batch against
-        about 30 s each one by one)."""
+        compiles: on the 2-core CPU the quick evaluate stage took 135 s batched against 343 s
+        one by one, with the same success rates)."""
         if self._batched_eval == "auto":
             from learning.evaluate import mixed_by_default
 
