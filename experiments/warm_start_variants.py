@@ -77,6 +77,27 @@ def adjoint_duals(problem, cfg, x, f, U):
     return jnp.concatenate([lams, -g[-1][None]], 0) / rv
 
 
+def carried_start(problem, prev):
+    """The library's shifted start at the previous solve's penalty factor (the library
+    restarts at factor 1, the multipliers rho P kept)."""
+    from centroidal import admm
+
+    w, k = admm.warm_start(problem, prev), prev.rho_factor
+    return w.replace(P=w.P / k, U=w.U / k, rho_factor=k)
+
+
+def restart(problem, solution, reset_rho: bool):
+    """A converged solution as the start of its own problem again (iterations reset),
+    at its penalty factor or, reset_rho, at factor 1 with its multipliers rho P kept."""
+    from centroidal import admm
+
+    k = solution.rho_factor
+    s = (admm._fresh(problem, solution.x, solution.f, solution.P * k, solution.U * k)
+         if reset_rho else admm._fresh(problem, solution.x, solution.f, solution.P,
+                                       solution.U, k))
+    return s.replace(z=solution.z)
+
+
 def main(argv=None) -> None:
     args = parse(argv)
     from dataclasses import replace
@@ -92,10 +113,9 @@ def main(argv=None) -> None:
     def start(variant, problem, cfg, prev):
         if prev is None or variant == "cold":
             return None
-        w = admm.warm_start(problem, prev)
         if variant == "carry_rho":
-            k = prev.rho_factor
-            return w.replace(P=w.P / k, U=w.U / k, rho_factor=k)
+            return carried_start(problem, prev)
+        w = admm.warm_start(problem, prev)
         if variant == "zero_duals":
             return w.replace(P=jnp.zeros_like(w.P), U=jnp.zeros_like(w.U))
         if variant.startswith("adjoint"):
@@ -165,11 +185,6 @@ def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dic
 
     cfg = ocp.default_config("trot")
     solve = jax.jit(lambda p, init: admm.solve(p, cfg, init))
-
-    def carried(problem, prev):  # the shifted start at the previous penalty factor
-        w, k = admm.warm_start(problem, prev), prev.rho_factor
-        return w.replace(P=w.P / k, U=w.U / k, rho_factor=k)
-
     t0 = time.perf_counter()
     probs, sols = scenarios.follow_plans(get_gait("trot"), cfg, [speed, 0.0, 0.0], n_replans,
                                          lambda p, prev: solve(p, None if prev is None
@@ -178,14 +193,13 @@ def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dic
     iters = {
         "steady_cold": [int(solve(probs[k], None).iters) for k in ks],
         "steady_shifted": [int(sols[k].iters) for k in ks],  # the warm-started replans
-        "steady_carry_rho": [int(solve(probs[k], carried(probs[k], sols[k - 1])).iters)
+        "steady_carry_rho": [int(solve(probs[k], carried_start(probs[k], sols[k - 1])).iters)
                              for k in ks],
-        "steady_same_problem": [int(solve(probs[k], admm._fresh(
-            probs[k], sols[k].x, sols[k].f, sols[k].P, sols[k].U,
-            sols[k].rho_factor).replace(z=sols[k].z)).iters) for k in ks],
-        "steady_same_problem_rho_reset": [int(solve(probs[k], admm._fresh(
-            probs[k], sols[k].x, sols[k].f, sols[k].P * sols[k].rho_factor,
-            sols[k].U * sols[k].rho_factor).replace(z=sols[k].z)).iters) for k in ks]}
+        "steady_same_problem": [int(solve(probs[k], restart(probs[k], sols[k], False)).iters)
+                                for k in ks],
+        "steady_same_problem_rho_reset": [int(solve(probs[k], restart(probs[k], sols[k],
+                                                                      True)).iters)
+                                          for k in ks]}
     # the shifted multipliers' distance to the new ones, against the new ones' size
     dist, size = [], []
     for k in ks:

@@ -32,7 +32,8 @@ from centroidal import mpc as MPC
 from centroidal.gaits import KNOT_DT, get_gait
 from learning import collect
 from learning import perturb as P
-from learning.controllers import START_KEYS, Controller, Log, batched_rollout, mixed, start_from
+from learning.controllers import START_KEYS, Controller, Log, batched_rollout, start_from
+from learning.controllers import mixed as mixed_controller
 from mjx_solo import parallel
 from mjx_solo.env import SoloEnv, quat_yaw
 
@@ -145,7 +146,7 @@ def run_mixed(controllers: dict[str, Controller], starts: dict, seconds: float,
     (m + 1) N - 1), one compile for all. The same episodes as run_controller of each
     (float rounding aside); what differs is the cost (see controllers.Mixed)."""
     names = list(controllers)
-    ctrl = mixed(controllers[n] for n in names)
+    ctrl = mixed_controller(controllers.values())
     mesh = parallel.batch_mesh() if mesh is None else mesh
     n = len(starts["t0"])
     parallel.check_divisible(n, mesh)

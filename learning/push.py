@@ -126,29 +126,20 @@ def push_recovery(run: Callable[[dict], object], starts: dict, cfg: PushConfig,
     cfg.validate()
     rows = push_starts(starts, cfg)
     n = len(rows["t0"])
-    if cfg.method == "grid":
-        levels = 2 ** cfg.iters - 1
-        tiled = {k: np.concatenate([a] * levels) for k, a in rows.items()}
+    on_grid = cfg.method == "grid"
+    levels = 2 ** cfg.iters - 1
+    batch = {k: np.concatenate([a] * levels) for k, a in rows.items()} if on_grid else rows
+    calls = iter(range(cfg.iters))
 
-        def survive(force):
-            ok = ~np.asarray(run(with_force(tiled, force)).failed)[:, -1]
-            if progress is not None:
-                progress(f"[push] {levels} forces x {n} rows in one batch: "
-                         f"{ok.mean():.0%} survive")
-            return ok
+    def survive(force):
+        ok = ~np.asarray(run(with_force(batch, force)).failed)[:, -1]
+        if progress is not None:
+            what = (f"{levels} forces x {n} rows in one batch" if on_grid
+                    else f"iteration {next(calls) + 1}/{cfg.iters}")
+            progress(f"[push] {what}: {ok.mean():.0%} survive")
+        return ok
 
-        lo, _, verified = grid(survive, n, *cfg.force_range, cfg.iters)
-    else:
-        it = iter(range(cfg.iters))
-
-        def survive(force):
-            i = next(it)
-            ok = ~np.asarray(run(with_force(rows, force)).failed)[:, -1]
-            if progress is not None:
-                progress(f"[push] iteration {i + 1}/{cfg.iters}: {ok.mean():.0%} survive")
-            return ok
-
-        lo, _, verified = bisect(survive, n, *cfg.force_range, cfg.iters)
+    lo, _, verified = (grid if on_grid else bisect)(survive, n, *cfg.force_range, cfg.iters)
     imp = (lo * dt).reshape(cfg.directions, cfg.episodes)
     return dict(force_n=lo, verified=verified, direction_deg=cfg.angles_deg(),
                 max_impulse_ns=imp.mean(1), min_impulse_ns=imp.min(1),
