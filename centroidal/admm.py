@@ -279,6 +279,50 @@ def warm_start(problem: CentroidalProblem, previous: Solution) -> Solution:
     return _fresh(problem, x, f, P * previous.rho_factor, U * previous.rho_factor)
 
 
+@full_precision
+def periodic_start(problem: CentroidalProblem, previous: Solution) -> Solution:
+    """A solution of one gait period earlier as the start of this problem: states and
+    box copy translated in xy by the initial CoM's displacement, forces, multipliers and
+    penalty factor kept (a steady periodic gait poses the same problem again, moved
+    forward: its converged solution is then a fixed point), x_0 the measurement, the
+    knot times this problem's. Meaningful only where the contact flags of the two
+    problems are equal (the caller checks, see solve_from); no rotation, so a turning
+    gait's period-old solution is off by the yaw it turned (and loses to the shifted
+    start in solve_from)."""
+    d = jnp.zeros(3, problem.x0.dtype).at[:2].set(problem.x0[:2] - previous.x[0, :2])
+    x = previous.x.at[:, :3].add(d).at[0].set(problem.x0)
+    s = _fresh(problem, x, previous.f, previous.P, previous.U, previous.rho_factor)
+    return s.replace(z=previous.z + d)
+
+
+def _score(cfg, s: Solution):
+    """max(primal / tol_primal, dual / (tol_dual * |multipliers|)) after an iteration:
+    how far from the stopping rule (inf for NaN)."""
+    scale = jnp.maximum(jnp.sqrt(jnp.sum((_rho_rows(cfg, s.rho_factor) * s.P) ** 2)), 1.0)
+    r = jnp.maximum(s.primal / cfg.tol_primal, s.dual / (cfg.tol_dual * scale))
+    return jnp.where(jnp.isnan(r), jnp.inf, r)
+
+
+@full_precision
+def solve_from(problem: CentroidalProblem, cfg: CentroidalConfig, starts, valid) -> Solution:
+    """solve() from the best of several starts (e.g. warm_start and periodic_start):
+    one ADMM iteration from each, then the iterations go on from the one whose
+    residuals lie nearest the stopping rule (valid: one () bool per start; an invalid
+    start is never taken, the first is always valid). The returned iters count every
+    iteration spent, the other starts' trial iterations included."""
+    if len(starts) != len(valid) or not starts:
+        raise ValueError("solve_from needs one validity flag per start, and a start")
+    if len(starts) == 1:
+        return solve(problem, cfg, starts[0])
+    lo, hi = box_bounds(problem, cfg)
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *starts)
+    tried = jax.vmap(lambda s: _admm_iteration(problem, cfg, lo, hi, s))(stacked)
+    ok = jnp.stack([jnp.array(True)] + [jnp.asarray(v, bool) for v in valid[1:]])
+    best = jnp.argmin(jnp.where(ok, jax.vmap(lambda s: _score(cfg, s))(tried), jnp.inf))
+    s = jax.tree.map(lambda a: a[best], tried)
+    return solve(problem, cfg, s.replace(iters=jnp.array(len(starts), jnp.int32)))
+
+
 def _step(cfg):
     return lambda o, s: _admm_iteration(o[0], cfg, o[1], o[2], s)
 

@@ -48,6 +48,11 @@ class ExpertConfig:
     centroidal: dict = field(default_factory=dict)  # overrides of ocp.default_config
     gait_overrides: dict = field(default_factory=dict)  # overrides of get_gait
     push_off: str | None = None  # "pd" or "feedforward"; None: the gait's (_PUSH_OFF)
+    # Also start each centroidal solve from the solution of one gait period earlier,
+    # translated (admm.periodic_start), keeping whichever start lies nearer the stopping
+    # rule after one iteration (admm.solve_from). Beyond the paper: on a steady trot the
+    # one-knot shift saves nothing (its new last interval moves every costate).
+    periodic_start: bool = True
 
 
 @pytree.dataclass
@@ -61,6 +66,11 @@ class MPCState:
     ilqr_iters: jnp.ndarray
     ilqr_converged: jnp.ndarray
     cold: jnp.ndarray  # () bool: the next replan starts cold (no warm start to use)
+    # the last gait period's solutions, one slot per knot time modulo the period
+    # (ExpertConfig.periodic_start; one unused slot without it): leaves (P, ...)
+    history: admm.Solution
+    history_contact: jnp.ndarray  # (P, N+1, 4) their problems' contact flags
+    history_ok: jnp.ndarray  # (P,) bool: the slot holds a converged solution
 
 
 @pytree.dataclass
@@ -112,6 +122,9 @@ class Expert:
             raise ValueError(f"delay_ms must be in [0, {self.steps_per_replan}), got "
                              f"{config.delay_ms}")
         self.q_nom_joints = jnp.asarray(env.q0[7:], jnp.float32)
+        knots = self.gait.period / KNOT_DT  # history slots: one per replan of a period
+        self.period_knots = (int(round(knots)) if config.periodic_start
+                             and abs(knots - round(knots)) < 1e-6 else 0)
 
     def parameters(self) -> dict:
         """Every resolved parameter of this expert (gait with its PD gains, centroidal
@@ -156,24 +169,44 @@ class Expert:
                        f=sol.f[:n] * self.env.mass, contact=plan.contact[:n])
         return ks, new
 
-    def _solve(self, state: EnvState, command, previous: admm.Solution | None,
+    def _solve(self, state: EnvState, command, previous: MPCState | None,
                u_init, cold=None) -> MPCState:
         """Both OCPs from the state's time and measured (ground-truth) state; cold
-        (() bool, traced) selects the cold start over the warm start `previous`."""
+        (() bool, traced) selects the cold start over the warm starts of `previous`."""
         q, v = state.data.qpos, state.data.qvel
         plan, problem = self._problem(state.t, q, v, command)
         start = admm.cold_start(problem)
+        slot = jnp.round(state.t / KNOT_DT).astype(jnp.int32) % max(self.period_knots, 1)
         if previous is not None:
-            warm = admm.warm_start(problem, previous)
+            warm = admm.warm_start(problem, previous.centroidal)
             start = jax.tree.map(lambda c, w: jnp.where(cold, c, w), start, warm)
             u_init = jnp.where(cold, self._rest_controls(plan, v), u_init)
         elif u_init is None:
             u_init = self._rest_controls(plan, v)
-        sol = admm.solve(problem, self.ccfg, start)
+        if self.period_knots and previous is not None:
+            old = jax.tree.map(lambda a: a[slot], previous.history)
+            # the slot's solution is one period old, converged, on the same contact flags
+            ok = (~cold & previous.history_ok[slot]
+                  & (jnp.abs(state.t - old.t[0] - self.gait.period) < 0.1 * KNOT_DT)
+                  & jnp.all(previous.history_contact[slot] == problem.contact))
+            sol = admm.solve_from(problem, self.ccfg,
+                                  [start, admm.periodic_start(problem, old)], [True, ok])
+            hist, hist_c, hist_ok = (previous.history, previous.history_contact,
+                                     previous.history_ok)
+        else:
+            sol = admm.solve(problem, self.ccfg, start)
+            p = max(self.period_knots, 1)
+            hist = jax.tree.map(lambda a: jnp.broadcast_to(a, (p,) + a.shape), sol)
+            hist_c = jnp.broadcast_to(problem.contact, (p,) + problem.contact.shape)
+            hist_ok = jnp.zeros(p, bool)
+        hist = jax.tree.map(lambda h, a: h.at[slot].set(a), hist, sol)
+        hist_c = hist_c.at[slot].set(problem.contact)
+        hist_ok = hist_ok.at[slot].set(sol.converged & (self.period_knots > 0))
         ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
         return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
                         admm_converged=sol.converged, ilqr_iters=ks.iters,
-                        ilqr_converged=ks.converged, cold=jnp.array(False))
+                        ilqr_converged=ks.converged, cold=jnp.array(False), history=hist,
+                        history_contact=hist_c, history_ok=hist_ok)
 
     @full_precision
     def init(self, state: EnvState, command) -> MPCState:
@@ -201,7 +234,7 @@ class Expert:
         has passed since the last solve (not for a re-solve at the same time)."""
         moved = state.t - mpc.t > 0.5 * KNOT_DT
         u_init = jnp.where(moved, jnp.concatenate([mpc.u[1:], mpc.u[-1:]]), mpc.u)
-        new = self._solve(state, command, mpc.centroidal, u_init, mpc.cold)
+        new = self._solve(state, command, mpc, u_init, mpc.cold)
         old = jax.tree.map(lambda n, o: jnp.where(mpc.cold, n, o), new.plan, mpc.plan)
         return new, old
 

@@ -55,7 +55,9 @@ def test_batched_equals_looped_cold_start_equals_init_and_no_recompile(trot):
     # the blank state's first replan is the same cold solve as init
     mpc = jax.jit(expert.init)(one, cmd)
     np.testing.assert_allclose(traj.plan_f[0], mpc.plan.f[0], atol=1e-3)
-    np.testing.assert_allclose(traj.admm_iters[0], mpc.admm_iters)
+    # the same iterations, plus the periodic start's trial iteration (admm.solve_from),
+    # which a rollout's replans spend even when no period-old solution exists yet
+    np.testing.assert_allclose(traj.admm_iters[0], mpc.admm_iters + (expert.period_knots > 0))
     # a second call with other values reuses the compiled rollout
     trot["roll"](trot["states"], trot["cmd"] * 0.5)
     assert trot["roll"]._cache_size() == 1
