@@ -323,6 +323,36 @@ def solve_from(problem: CentroidalProblem, cfg: CentroidalConfig, starts, valid)
     return solve(problem, cfg, s.replace(iters=jnp.array(len(starts), jnp.int32)))
 
 
+# periodic_mismatch's default bounds: |CoM| [m], |CoM velocity| [m/s], |h| [m^2/s]. In
+# closed loop in MJX a steady trot repeats its state to 0.4 mm, 4 mm/s, 4e-4 a period
+# later (jump 1.9 mm, 11 mm/s, 1.4e-3, means of the largest component; the bound, 4 mm,
+# 71 mm/s, 0.012, does not); from states perturbed as bench_centroidal does (5 mm,
+# 0.05 m/s, 0.005 per component) the period-old start took 48 iterations where the
+# shifted one took 29 (trot): the carried penalty factor and multipliers belong to
+# another problem there. Bounds of 3 mm, 0.03 m/s, 0.003 shut the jump out as well (37.9
+# iterations in closed loop against 8.0 without a bound), so these lie at about 1.2x
+# the perturbation's standard deviation: most perturbed states fail them.
+PERIODIC_TOL = (0.006, 0.06, 0.006)
+
+
+def periodic_mismatch(problem: CentroidalProblem, old: Solution, tol=PERIODIC_TOL):
+    """() bool: the measured state repeats old's initial state (xy aside) within tol, per
+    block (CoM, CoM velocity, angular momentum / mass; largest component)."""
+    d = jnp.abs(problem.x0 - old.x[0]).at[:2].set(0.0).reshape(3, 3).max(-1)
+    return jnp.all(d <= jnp.asarray(tol, d.dtype))
+
+
+def replan_periodic(problem: CentroidalProblem, cfg: CentroidalConfig, start: Solution,
+                    old: Solution, old_contact, ok=True, tol=PERIODIC_TOL) -> Solution:
+    """solve_from the better of `start` (warm_start of the previous replan, or the cold
+    start) and periodic_start of `old`, the solution of one gait period earlier, whose
+    problem had the contact flags old_contact (N+1, 4): taken only where they equal this
+    problem's, the state repeats old's within tol (periodic_mismatch) and ok (() bool)."""
+    same = (jnp.all(jnp.asarray(old_contact) == problem.contact) & jnp.asarray(ok, bool)
+            & periodic_mismatch(problem, old, tol))
+    return solve_from(problem, cfg, [start, periodic_start(problem, old)], [True, same])
+
+
 def _step(cfg):
     return lambda o, s: _admm_iteration(o[0], cfg, o[1], o[2], s)
 

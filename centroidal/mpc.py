@@ -49,9 +49,11 @@ class ExpertConfig:
     gait_overrides: dict = field(default_factory=dict)  # overrides of get_gait
     push_off: str | None = None  # "pd" or "feedforward"; None: the gait's (_PUSH_OFF)
     # Also start each centroidal solve from the solution of one gait period earlier,
-    # translated (admm.periodic_start), keeping whichever start lies nearer the stopping
-    # rule after one iteration (admm.solve_from). Beyond the paper: on a steady trot the
-    # one-knot shift saves nothing (its new last interval moves every costate).
+    # translated (admm.periodic_start), where the contact flags are the same and the
+    # state repeats that one's (admm.periodic_mismatch), keeping whichever start lies
+    # nearer the stopping rule after one iteration (admm.solve_from). Beyond the paper:
+    # on a steady trot the one-knot shift saves nothing (its new last interval moves
+    # every costate).
     periodic_start: bool = True
 
 
@@ -169,39 +171,50 @@ class Expert:
                        f=sol.f[:n] * self.env.mass, contact=plan.contact[:n])
         return ks, new
 
-    def _solve(self, state: EnvState, command, previous: MPCState | None,
-               u_init, cold=None) -> MPCState:
-        """Both OCPs from the state's time and measured (ground-truth) state; cold
-        (() bool, traced) selects the cold start over the warm starts of `previous`."""
-        q, v = state.data.qpos, state.data.qvel
-        plan, problem = self._problem(state.t, q, v, command)
+    @full_precision
+    def centroidal_solve(self, problem, t, previous: MPCState | None = None, cold=None):
+        """The centroidal solve of a replan at time t (what `replan` runs, also timed on
+        its own by experiments.bench_centroidal --closed-loop): from the cold start, or
+        (previous given, cold False) from the shifted previous solution and, with
+        periodic_start, the better of it and previous's solution of one gait period
+        earlier. Returns (solution, history, history_contact, history_ok), the history
+        ring with this solution written to its slot."""
         start = admm.cold_start(problem)
-        slot = jnp.round(state.t / KNOT_DT).astype(jnp.int32) % max(self.period_knots, 1)
+        p = max(self.period_knots, 1)
+        slot = jnp.round(t / KNOT_DT).astype(jnp.int32) % p
         if previous is not None:
             warm = admm.warm_start(problem, previous.centroidal)
             start = jax.tree.map(lambda c, w: jnp.where(cold, c, w), start, warm)
-            u_init = jnp.where(cold, self._rest_controls(plan, v), u_init)
-        elif u_init is None:
-            u_init = self._rest_controls(plan, v)
         if self.period_knots and previous is not None:
             old = jax.tree.map(lambda a: a[slot], previous.history)
             # the slot's solution is one period old, converged, on the same contact flags
             ok = (~cold & previous.history_ok[slot]
-                  & (jnp.abs(state.t - old.t[0] - self.gait.period) < 0.1 * KNOT_DT)
-                  & jnp.all(previous.history_contact[slot] == problem.contact))
-            sol = admm.solve_from(problem, self.ccfg,
-                                  [start, admm.periodic_start(problem, old)], [True, ok])
+                  & (jnp.abs(t - old.t[0] - self.gait.period) < 0.1 * KNOT_DT))
+            sol = admm.replan_periodic(problem, self.ccfg, start, old,
+                                       previous.history_contact[slot], ok)
             hist, hist_c, hist_ok = (previous.history, previous.history_contact,
                                      previous.history_ok)
         else:
             sol = admm.solve(problem, self.ccfg, start)
-            p = max(self.period_knots, 1)
             hist = jax.tree.map(lambda a: jnp.broadcast_to(a, (p,) + a.shape), sol)
             hist_c = jnp.broadcast_to(problem.contact, (p,) + problem.contact.shape)
             hist_ok = jnp.zeros(p, bool)
         hist = jax.tree.map(lambda h, a: h.at[slot].set(a), hist, sol)
         hist_c = hist_c.at[slot].set(problem.contact)
         hist_ok = hist_ok.at[slot].set(sol.converged & (self.period_knots > 0))
+        return sol, hist, hist_c, hist_ok
+
+    def _solve(self, state: EnvState, command, previous: MPCState | None,
+               u_init, cold=None) -> MPCState:
+        """Both OCPs from the state's time and measured (ground-truth) state; cold
+        (() bool, traced) selects the cold start over the warm starts of `previous`."""
+        q, v = state.data.qpos, state.data.qvel
+        plan, problem = self._problem(state.t, q, v, command)
+        if previous is not None:
+            u_init = jnp.where(cold, self._rest_controls(plan, v), u_init)
+        elif u_init is None:
+            u_init = self._rest_controls(plan, v)
+        sol, hist, hist_c, hist_ok = self.centroidal_solve(problem, state.t, previous, cold)
         ks, new = self._kinematic(plan, problem, sol, q, v, u_init)
         return MPCState(t=state.t, centroidal=sol, u=ks.u, plan=new, admm_iters=sol.iters,
                         admm_converged=sol.converged, ilqr_iters=ks.iters,

@@ -41,15 +41,25 @@ def nominal_problem(gait: Gait, cfg: CentroidalConfig, command, t0=0.0, x0=None,
 
 
 def follow_plans(gait: Gait, cfg: CentroidalConfig, command, n_replans: int,
-                 solve: Callable[[CentroidalProblem, Solution | None], Solution]):
+                 solve: Callable[..., Solution], periodic: bool = False):
     """Replan n_replans times, 0.05 s apart, the robot following each plan exactly.
-    solve(problem, previous_solution_or_None) -> Solution. Returns the problems and
-    solutions (lists)."""
+    solve(problem, previous_solution_or_None) -> Solution; with periodic,
+    solve(problem, previous, period_old) with period_old = (problem, solution) of one
+    gait period earlier (None in the first period; the gait's period must be a multiple
+    of the knot spacing). Returns the problems and solutions (lists)."""
     x, feet, t0, prev = standing_state(), None, 0.0, None
     problems, solutions = [], []
-    for _ in range(n_replans):
+    knots = int(round(gait.period / KNOT_DT))
+    if periodic and abs(gait.period / KNOT_DT - knots) > 1e-6:
+        raise ValueError(f"gait {gait.name!r}: period {gait.period} s is no multiple of the "
+                         f"{KNOT_DT} s knots: no period-old solution to start from")
+    for i in range(n_replans):
         p = nominal_problem(gait, cfg, command, t0, x, feet)
-        s = solve(p, prev)
+        if periodic:
+            old = (problems[i - knots], solutions[i - knots]) if i >= knots else None
+            s = solve(p, prev, old)
+        else:
+            s = solve(p, prev)
         problems.append(p)
         solutions.append(s)
         prev, feet = s, p.feet[1]

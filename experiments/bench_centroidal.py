@@ -7,7 +7,8 @@ For each gait, the robot first follows its own plans for 0.6 s (steady replannin
 then a batch of replans is solved in one call, each robot with its own measured
 state (the steady state plus Gaussian noise: 5 mm CoM, 0.05 m/s velocity, 0.005
 m^2/s angular momentum / mass), warm-started from the steady previous solution
-(--cold: from the reference). Single-solve latency is the median over repeated
+(--cold: from the reference; --periodic: from the better of that and the solution of
+one gait period earlier, admm.replan_periodic, as the expert starts). Single-solve latency is the median over repeated
 batch-1 calls. --precisions highest default also times the batches >= 4096 with the
 device's default matmul precision (TF32 on an Ampere or newer GPU; see
 mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest problem
@@ -17,9 +18,10 @@ straggler_chunk; the default 32:0.0625 suits the CPU, whose cost is about linear
 batch, a GPU's is not), all in the same run and on the same problems (the steady state
 is computed once per gait, at the first precision). Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
-matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
+start, matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
 iters_max, converged, compile_s, cpu_runtime (CPU rows)} and a plot beside it.
---cpu-runtime legacy runs XLA's older CPU runtime (mjx_solo.cpu_runtime): faster for
+--closed-loop R times single solves of the expert's own replans in closed loop (see
+closed_loop_latency). --cpu-runtime legacy runs XLA's older CPU runtime (mjx_solo.cpu_runtime): faster for
 a single solve.
 """
 
@@ -46,7 +48,13 @@ def KEY(r: dict) -> tuple:
     lock, chunk = _compaction_fields(r)
     if _plain_vmap(lock, CentroidalConfig.max_iters, r["batch"]):  # the bench keeps max_iters
         lock, chunk = 0, None
-    return r["gait"], r["batch"], r["warm"], prec, lock, chunk, r.get("cpu_runtime", "thunk")
+    return (r["gait"], r["batch"], r["warm"], prec, lock, chunk, r.get("cpu_runtime", "thunk"),
+            _start(r))
+
+
+def _start(r: dict) -> str:
+    """A row's start: shifted (rows before the field: warm), periodic or cold."""
+    return r.get("start", "shifted" if r["warm"] else "cold")
 
 
 def _compaction_fields(r: dict) -> tuple[int, float]:
@@ -82,6 +90,9 @@ def parse() -> argparse.Namespace:
     p.add_argument("--batches", type=int, nargs="*", default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--cold", action="store_true", help="also time cold starts")
+    p.add_argument("--periodic", action="store_true",
+                   help="also time the expert's starts: the better of the shifted one and "
+                        "the solution of one gait period earlier (admm.replan_periodic)")
     from mjx_solo.precision import CHOICES  # jax imported, no backend started
 
     p.add_argument("--precisions", nargs="+", default=None, choices=CHOICES,
@@ -94,6 +105,10 @@ def parse() -> argparse.Namespace:
     p.add_argument("--compaction", nargs="+", default=[], metavar="L:F", type=_compaction,
                    help="also time the batches >= 4096 with lockstep_iters L and "
                         "straggler_chunk F (e.g. 40:0.125), at the first precision")
+    p.add_argument("--closed-loop", type=int, default=0, metavar="R",
+                   help="also time single solves of the expert's own replans: R replans in "
+                        "closed loop in MJX per gait, replans 40..R-1 timed at batch 1 with "
+                        "the expert's starts, the shifted start alone and cold (0: none)")
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--cpu-runtime", default=None, choices=["thunk", "legacy"],
                    help="XLA's CPU runtime (mjx_solo.cpu_runtime; default: the process's, "
@@ -115,7 +130,7 @@ def main() -> None:
     import numpy as np
 
     from centroidal import admm, ocp, scenarios
-    from centroidal.gaits import get_gait
+    from centroidal.gaits import KNOT_DT, get_gait
     from experiments.results_io import device_name, write_results
     from mjx_solo import parallel
     from mjx_solo import precision as mp
@@ -134,9 +149,13 @@ def main() -> None:
         if name not in steady:
             gait, cfg0 = get_gait(name), ocp.default_config(name)
             step = jax.jit(lambda p, prev: admm.replan(p, cfg0, prev))
-            probs, sols = scenarios.follow_plans(gait, cfg0,
-                                                 [command.get(name, 0.3), 0.0, 0.0], 13, step)
-            steady[name] = probs[-1], sols[-2]
+            knots = int(round(gait.period / KNOT_DT))
+            probs, sols = scenarios.follow_plans(gait, cfg0, [command.get(name, 0.3), 0.0, 0.0],
+                                                 max(13, 2 * knots + 3),
+                                                 lambda p, prev, old: step(p, prev),
+                                                 periodic=True)
+            # the problem, the previous replan's solution, that of one period earlier
+            steady[name] = probs[-1], sols[-2], sols[-1 - knots], probs[-1 - knots].contact
         return steady[name]
 
     rows, large = [], [b for b in batches if b >= 4096]
@@ -145,10 +164,18 @@ def main() -> None:
         """Times gait name at the batches bs; appends a row to rows and writes the file
         after each (a run cut short keeps what it measured)."""
         cfg = ocp.default_config(name, **over)
-        p_ss, prev_ss = steady_state(name)
-        for warm in [True] + ([False] if args.cold else []):
-            def one(p, prev):
-                return admm.solve(p, cfg, admm.warm_start(p, prev) if warm else None)
+        p_ss, prev_ss, old_ss, old_contact = steady_state(name)
+        starts = ["shifted"] + (["periodic"] if args.periodic else []) + \
+            (["cold"] if args.cold else [])
+        for start in starts:
+            warm = start != "cold"
+
+            def one(p, prev, start=start):
+                if start == "periodic":
+                    return admm.replan_periodic(p, cfg, admm.warm_start(p, prev[0]), prev[1],
+                                                old_contact)
+                return admm.solve(p, cfg, admm.warm_start(p, prev) if start == "shifted"
+                                  else None)
 
             for b in bs:
                 n_use = n_dev if b % n_dev == 0 else 1
@@ -157,7 +184,8 @@ def main() -> None:
                     [0.005, 0.05, 0.005], 3)
                 batch_p = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), p_ss)
                 batch_p = batch_p.replace(x0=batch_p.x0 + jnp.asarray(noise, batch_p.x0.dtype))
-                batch_prev = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), prev_ss)
+                batch_prev = jax.tree.map(lambda a: jnp.broadcast_to(a, (b,) + a.shape),
+                                          (prev_ss, old_ss) if start == "periodic" else prev_ss)
                 inputs = parallel.shard_batch((batch_p, batch_prev), mesh)
                 fn = parallel.sharded(lambda pp: jax.vmap(one)(*pp), mesh)
                 t0 = time.perf_counter()
@@ -170,7 +198,7 @@ def main() -> None:
                     times.append(time.perf_counter() - t0)
                 t = float(np.median(times))
                 it = np.asarray(out.iters)
-                rows.append({"device": dev, "gait": name, "batch": b, "warm": warm,
+                rows.append({"device": dev, "gait": name, "batch": b, "warm": warm, "start": start,
                              "matmul_precision": prec, "lockstep_iters": cfg.lockstep_iters,
                              "straggler_chunk": cfg.straggler_chunk,
                              "solves_per_s": round(b / t, 1),
@@ -180,7 +208,7 @@ def main() -> None:
                              "converged": round(float(np.asarray(out.converged).mean()), 4),
                              "compile_s": round(compile_s, 2), "n_devices": n_use,
                              **({} if gpu else {"cpu_runtime": cpu_runtime.current()})})
-                print(f"{name:>6} {'warm' if warm else 'cold':>5} {b:>6} {b / t:>10,.0f} "
+                print(f"{name:>6} {start:>8} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
                       f"{prec} {_variant(cfg, b)}", flush=True)
                 if not args.no_write:
@@ -194,10 +222,80 @@ def main() -> None:
                     bench_gait(name, prec, large, lockstep_iters=0)
                 for lock, chunk in (args.compaction if i == 0 else []):
                     bench_gait(name, prec, large, lockstep_iters=lock, straggler_chunk=chunk)
+    if args.closed_loop > 40:
+        for name in args.gaits:
+            rows += closed_loop_latency(name, args.closed_loop, max(args.repeats, 10))
+            if not args.no_write:
+                write_results("bench_centroidal", rows, complete=False, keys=KEY)
     if not args.no_write and rows:
         path = write_results("bench_centroidal", rows, keys=KEY)
         print("wrote", path)
         plot(path)
+
+
+def closed_loop_latency(name: str, n_replans: int, repeats: int, first: int = 40) -> list[dict]:
+    """--closed-loop: the expert (ExpertConfig.periodic_start) runs n_replans replans in
+    closed loop in MJX, one robot from q0 (trot 0.5 m/s, bound 0.3, jump in place); the
+    centroidal solve of each replan from `first` on is then timed alone at batch 1
+    (Expert.centroidal_solve on the recorded problem and MPC state; median of `repeats`
+    calls), with the expert's starts, the shifted start alone and cold. Rows: start
+    closed_loop_{periodic,shifted,cold}, latency_ms the median over the replans."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import admm
+    from centroidal import mpc as MPC
+    from experiments.results_io import device_name
+    from mjx_solo import cpu_runtime
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    cmd = jnp.array([{"trot": 0.5, "bound": 0.3}.get(name, 0.0), 0.0, 0.0])
+    ex = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=True))
+    alone = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=False))
+    period = jax.jit(lambda s, mpc: ex.rollout(s, mpc, cmd, 1, 50)[:2])
+    problem = jax.jit(lambda s: ex._problem(s.t, s.data.qpos, s.data.qvel, cmd)[1])
+    s = env.reset(jax.random.PRNGKey(0))
+    mpc, recorded = ex.blank(s, cmd), []
+    for k in range(n_replans):
+        if k >= first:
+            recorded.append((problem(s), s.t, mpc))
+        s, mpc = period(s, mpc)
+    fns = {"periodic": jax.jit(lambda p, t, m: ex.centroidal_solve(p, t, m, m.cold)[0]),
+           "shifted": jax.jit(lambda p, t, m: alone.centroidal_solve(p, t, m, m.cold)[0]),
+           "cold": jax.jit(lambda p, t, m: admm.solve(p, ex.ccfg))}
+    rows = []
+    for start, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*recorded[0]))
+        compile_s = time.perf_counter() - t0
+        lat, its = [], []
+        for args in recorded:
+            out = jax.block_until_ready(fn(*args))
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*args))
+                ts.append(time.perf_counter() - t0)
+            lat.append(float(np.median(ts)))
+            its.append(int(out.iters))
+        gpu = jax.default_backend() != "cpu"
+        rows.append({"device": device_name(), "gait": name, "batch": 1,
+                     "warm": start != "cold", "start": "closed_loop_" + start,
+                     "replans": f"{first}..{n_replans - 1}",
+                     "latency_ms": round(1e3 * float(np.median(lat)), 3),
+                     "latency_mean_ms": round(1e3 * float(np.mean(lat)), 3),
+                     "latency_p90_ms": round(1e3 * float(np.percentile(lat, 90)), 3),
+                     "solves_per_s": round(1.0 / float(np.median(lat)), 1),
+                     "iters_mean": round(float(np.mean(its)), 2), "iters_max": int(max(its)),
+                     "compile_s": round(compile_s, 2),
+                     **({} if gpu else {"cpu_runtime": cpu_runtime.current()})})
+        r = rows[-1]
+        print(f"{name:>6} {r['start']:>20} replans {r['replans']}: median {r['latency_ms']:.2f} "
+              f"ms (mean {r['latency_mean_ms']:.2f}, p90 {r['latency_p90_ms']:.2f}), "
+              f"{r['iters_mean']:.1f} iterations", flush=True)
+    return rows
 
 
 def _variant(cfg, batch: int) -> str:
@@ -226,8 +324,8 @@ def plot(path) -> None:
 
     def key(r):  # one line per device and setting; batches under compaction's minimum
         #         join the line of their run's setting
-        g, _, warm, prec, _, _, rt = KEY(r)
-        return (r["device"], g, warm, prec, *_compaction_fields(r), rt)
+        g, _, _, prec, _, _, rt, start = KEY(r)
+        return (r["device"], g, start, prec, *_compaction_fields(r), rt)
 
     def how(lock, chunk, runtime):
         rt = "" if runtime == "thunk" else f", {runtime} CPU runtime"
@@ -235,11 +333,12 @@ def plot(path) -> None:
             return ", plain vmap" + rt
         return ("" if (lock, chunk) == base else f", lockstep {lock} / {chunk:g}") + rt
 
+    rows = [r for r in rows if not _start(r).startswith("closed_loop")]  # batch 1 only
     for k in sorted({key(r) for r in rows}):
         rs = sorted((r for r in rows if key(r) == k), key=lambda r: r["batch"])
         mark = "o" if "H100" in k[0] else "s" if "H200" in k[0] else "^"  # by device
         ax.plot([r["batch"] for r in rs], [r["solves_per_s"] for r in rs], mark + "-",
-                label=f"{k[1]} ({'warm' if k[2] else 'cold'}, {k[3]}{how(*k[4:])}), {k[0]}")
+                label=f"{k[1]} ({k[2]}, {k[3]}{how(*k[4:])}), {k[0]}")
     ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="solves / s",
            title="Centroidal ADMM throughput")
     ax.grid(True, which="both", alpha=0.3)

@@ -1,6 +1,6 @@
 """Centroidal ADMM warm starts on steady replans: which part of the shifted solution helps.
 
-    python -m experiments.warm_start_variants            # trot and jump, ~1 min on a CPU
+    python -m experiments.warm_start_variants            # ~10 min on a 2-core CPU
 
 The issue asks a warm start to halve the ADMM iterations of a steady trot replan; the
 library's shifted warm start (centroidal.admm.warm_start) gives 0.89x there and 0.45x on
@@ -26,6 +26,12 @@ factor (a fixed point: one iteration) and once at factor 1 as a warm start resta
 what a shifted start costs beyond those comes from what the shift changes (a new last
 interval; the costates, which sum the gradients of every later knot, move all along the
 horizon).
+The steady section also follows the trot with the expert's starts (admm.replan_periodic:
+the better of the shifted start and the solution of one gait period earlier, translated;
+its trial iteration counted), against cold solves of its own replans. --closed-loop R
+runs the expert in closed loop in MJX for R replans per gait (--closed-loop-gaits) with
+and without the periodic start and re-solves replans 40..R-1 cold from the rollout's own
+states.
 It also gives, per
 replan, the largest distance (max over intervals of the per-interval norm) of the
 shifted and of zero multipliers from those of a solution of the same problem converged 100x
@@ -49,6 +55,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--replans", type=int, default=10, help="replans; the first 4 are left out")
     p.add_argument("--steady", type=int, default=60,
                    help="replans of the steady-trot section (0: none)")
+    p.add_argument("--closed-loop", type=int, default=100,
+                   help="replans of the closed-loop MJX section, per gait (0: none)")
+    p.add_argument("--closed-loop-gaits", nargs="+", default=["trot", "jump", "bound"])
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
 
@@ -169,6 +178,9 @@ def main(argv=None) -> None:
                      "replans": dist, "seconds": round(time.perf_counter() - t0, 1)})
     if args.steady > 20:
         rows += steady_trot(args.steady)
+    if args.closed_loop > 0:
+        for name in args.closed_loop_gaits:
+            rows += closed_loop(name, args.closed_loop)
     if not args.no_write:
         print("wrote", write_results("warm_start_variants", rows))
 
@@ -200,6 +212,17 @@ def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dic
         "steady_same_problem_rho_reset": [int(solve(probs[k], restart(probs[k], sols[k],
                                                                       True)).iters)
                                           for k in ks]}
+    # the expert's starts: the better of the shifted one and the solution of one period
+    # earlier (admm.replan_periodic, its trial iteration counted), on its own replans
+    both = jax.jit(lambda p, prev, old, flags: admm.replan_periodic(
+        p, cfg, admm.warm_start(p, prev), old, flags))
+    probs_p, sols_p = scenarios.follow_plans(
+        get_gait("trot"), cfg, [speed, 0.0, 0.0], n_replans,
+        lambda p, prev, old: solve(p, None) if prev is None else both(
+            p, prev, *((prev, jnp.zeros_like(p.contact)) if old is None
+                       else (old[1], old[0].contact))), periodic=True)
+    iters["steady_periodic"] = [int(sols_p[k].iters) for k in ks]
+    iters["steady_periodic_cold"] = [int(solve(probs_p[k], None).iters) for k in ks]
     # the shifted multipliers' distance to the new ones, against the new ones' size
     dist, size = [], []
     for k in ks:
@@ -227,6 +250,49 @@ def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dic
     print(f" trot steady: shifted multipliers {np.mean(dist):.1f} from the new ones (their "
           f"norm {np.mean(size):.1f}, per interval, means); consecutive references "
           f"{dref * 1000:.2f} mm apart")
+    return rows
+
+
+def closed_loop(name: str, n_replans: int, first: int = 40) -> list[dict]:
+    """The expert in closed loop in MJX (one robot from q0, trot 0.5 m/s, bound 0.3 m/s,
+    jump in place): the ADMM iterations of replans first..n_replans-1 with the expert's
+    starts (ExpertConfig.periodic_start, trial iteration counted) and with the shifted
+    start alone, each against cold solves of the same problems (the rollout's own
+    states at its replan times)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import admm
+    from centroidal import mpc as MPC
+    from experiments.results_io import device_name
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    speed = {"trot": 0.5, "bound": 0.3}.get(name, 0.0)
+    cmd = jnp.array([speed, 0.0, 0.0])
+    s0 = env.reset(jax.random.PRNGKey(0))
+    rows = []
+    for periodic in (True, False):
+        t0 = time.perf_counter()
+        ex = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=periodic))
+        _, _, traj = jax.jit(lambda s: ex.rollout(s, ex.blank(s, cmd), cmd, n_replans, 50))(s0)
+        cold = jax.jit(lambda t, q, v: admm.solve(ex._problem(t, q, v, cmd)[1], ex.ccfg).iters)
+        ks = range(first, n_replans)  # logged row k-1: the state at replan k
+        it = [int(traj.admm_iters[k]) for k in ks]
+        c = [int(cold(traj.t[k - 1], traj.q[k - 1], traj.v[k - 1])) for k in ks]
+        start = "closed_loop_" + ("periodic" if periodic else "shifted")
+        m, mc = float(np.mean(it)), float(np.mean(c))
+        rows.append({"device": device_name(), "gait": name, "start": start, "speed": speed,
+                     "replans": f"{first}..{n_replans - 1}", "iters": it,
+                     "iters_mean": round(m, 2), "cold_iters_mean": round(mc, 2),
+                     "ratio_to_cold": round(m / mc, 3),
+                     "failed": bool(np.asarray(traj.failed).any()),
+                     "vx_mean": round(float(np.asarray(traj.v[first:, 0]).mean()), 4),
+                     "seconds": round(time.perf_counter() - t0, 1)})
+        print(f"{name:>5} {start:>22} replans {first}..{n_replans - 1}: mean {m:.2f}, cold "
+              f"{mc:.2f}, x cold {m / mc:.3f}{', FELL' if rows[-1]['failed'] else ''}",
+              flush=True)
     return rows
 
 

@@ -108,9 +108,10 @@ def test_objective_matches_slsqp_in_float64(name):
 
 @pytest.mark.parametrize("name,speed,ratio", [("jump", 0.3, 0.55), ("trot", 0.5, 1.0)])
 def test_warm_start_on_steady_replans(name, speed, ratio):
-    """Warm start against cold start on the same steady replans. The issue asks for
-    half the iterations on a steady trot; this is not reached: measured 0.45 on jump
-    and 0.89 on trot (13.8 against 15.5 iterations), whose cold start (reference +
+    """The shifted warm start alone against cold start on the same steady replans. The
+    issue's half on a steady trot is reached by the periodic start beside it
+    (test_periodic_start_halves_the_iterations_of_a_steady_trot), not by this one alone:
+    measured 0.45 on jump and 0.89 on trot (13.8 against 15.5 iterations), whose cold start (reference +
     gravity forces, with residual balancing) is already close and whose ADMM tail is
     linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
     ratio, measured). Asserted at what is reached, so that a regression shows (before
@@ -133,6 +134,48 @@ def test_warm_start_on_steady_replans(name, speed, ratio):
         # horizon up to 5-10% of the peak force, against 1-3%): measured, left as is.
         assert float(jnp.abs(s_w.x[:, :3] - s_c.x[:, :3]).max()) < 1e-2
         assert abs(float(s_w.cost) - float(s_c.cost)) < 0.01 * float(s_c.cost) + 0.5
+
+
+def test_periodic_start_halves_the_iterations_of_a_steady_trot():
+    """The issue's number with the expert's starts: on replans of a steady trot (0.5 m/s,
+    replans 20-29: two gait periods in) the better of the shifted start and the solution
+    of one period earlier (admm.replan_periodic, its trial iteration counted) takes at
+    most half the cold start's iterations (measured 3.1 against 11.95 over replans
+    20-59), to the same plan; where the contact flags differ the period-old solution is
+    never taken, nor where the state does not repeat the period-old one (the solve is then
+    the shifted start's plus one trial iteration)."""
+    gait, cfg = get_gait("trot"), ocp.default_config("trot")
+    cold = jax.jit(lambda p: admm.solve(p, cfg))
+    both = jax.jit(lambda p, prev, old, flags: admm.replan_periodic(
+        p, cfg, admm.warm_start(p, prev), old, flags))
+
+    def solve(p, prev, old):
+        if prev is None:
+            return cold(p)
+        return both(p, prev, *((prev, jnp.zeros_like(p.contact)) if old is None
+                               else (old[1], old[0].contact)))
+
+    probs, sols = scenarios.follow_plans(gait, cfg, [0.5, 0.0, 0.0], 30, solve, periodic=True)
+    n_per = np.mean([int(s.iters) for s in sols[20:]])
+    cold_s = [cold(p) for p in probs[20:]]
+    n_cold = np.mean([int(s.iters) for s in cold_s])
+    assert n_per <= 0.5 * n_cold, (n_per, n_cold)
+    for s_p, s_c in zip(sols[20:], cold_s):
+        assert bool(s_p.converged)
+        assert float(jnp.abs(s_p.x[:, :3] - s_c.x[:, :3]).max()) < 1e-2
+        assert abs(float(s_p.cost) - float(s_c.cost)) < 0.01 * float(s_c.cost) + 0.5
+    # other contact flags: the period-old start is ruled out whatever it would score
+    p, prev = probs[25], sols[24]
+    shifted = jax.jit(lambda p, prev: admm.solve(p, cfg, admm.warm_start(p, prev)))(p, prev)
+    other = both(p, prev, sols[15], 1.0 - probs[15].contact)
+    assert int(other.iters) == int(shifted.iters) + 1
+    np.testing.assert_allclose(other.x, shifted.x, atol=1e-6)
+    # nor where the state does not repeat the period-old one (0.1 m/s off sideways)
+    assert bool(admm.periodic_mismatch(p, sols[15]))
+    far = p.replace(x0=p.x0.at[4].add(0.1))
+    assert not bool(admm.periodic_mismatch(far, sols[15]))
+    shifted = jax.jit(lambda p, prev: admm.solve(p, cfg, admm.warm_start(p, prev)))(far, prev)
+    assert int(both(far, prev, sols[15], probs[15].contact).iters) == int(shifted.iters) + 1
 
 
 def test_batched_equals_looped_and_no_recompile():
