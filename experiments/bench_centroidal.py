@@ -8,8 +8,9 @@ then a batch of replans is solved in one call, each robot with its own measured
 state (the steady state plus Gaussian noise: 5 mm CoM, 0.05 m/s velocity, 0.005
 m^2/s angular momentum / mass), warm-started from the steady previous solution
 (--cold: from the reference; --periodic: from the better of that and the solution of
-one gait period earlier, admm.replan_periodic, as the expert starts). Single-solve latency is the median over repeated
-batch-1 calls. --precisions highest default also times the batches >= 4096 with the
+one gait period earlier, admm.replan_periodic, as the expert starts). Single-solve
+latency is the median over repeated batch-1 calls. --precisions highest default also
+times the batches >= 4096 with the
 device's default matmul precision (TF32 on an Ampere or newer GPU; see
 mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest problem
 (see admm.solve), --compaction L:F ... with other compaction settings (L iterations in
@@ -21,8 +22,8 @@ experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
 start, matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
 iters_max, converged, compile_s, cpu_runtime (CPU rows)} and a plot beside it.
 --closed-loop R times single solves of the expert's own replans in closed loop (see
-closed_loop_latency). --cpu-runtime legacy runs XLA's older CPU runtime (mjx_solo.cpu_runtime): faster for
-a single solve.
+closed_loop_latency). --cpu-runtime legacy runs XLA's older CPU runtime
+(mjx_solo.cpu_runtime): faster for a single solve.
 """
 
 from __future__ import annotations

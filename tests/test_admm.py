@@ -109,11 +109,11 @@ def test_objective_matches_slsqp_in_float64(name):
 @pytest.mark.parametrize("name,speed,ratio", [("jump", 0.3, 0.55), ("trot", 0.5, 1.0)])
 def test_warm_start_on_steady_replans(name, speed, ratio):
     """The shifted warm start alone against cold start on the same steady replans. The
-    issue's half on a steady trot is reached by the periodic start beside it
-    (test_periodic_start_halves_the_iterations_of_a_steady_trot), not by this one alone:
-    measured 0.45 on jump and 0.89 on trot (13.8 against 15.5 iterations), whose cold start (reference +
-    gravity forces, with residual balancing) is already close and whose ADMM tail is
-    linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
+    issue's half on a steady trot is reached by the periodic start beside it (see
+    test_periodic_start_halves_the_iterations_of_a_steady_trot), not by this alone:
+    measured 0.45 on jump and 0.89 on trot (13.8 against 15.5 iterations), whose cold
+    start (reference + gravity forces, with residual balancing) is already close and
+    whose ADMM tail is linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
     ratio, measured). Asserted at what is reached, so that a regression shows (before
     the warm start re-shared gravity where the contact set changed, a new tail
     interval started at 1.5 m g: trot 1.0, jump 0.49)."""
