@@ -84,7 +84,10 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
 
     A benchmark writes after every row with complete=False and once more at its end
     (complete=True): a run cut off by a time limit keeps the rows it measured, and its
-    entry in meta["runs"] says "complete": false."""
+    entry in meta["runs"] says "complete": false.
+
+    A file that experiments.assemble_results wrote (meta["assembled_by"]) is replaced
+    whole: its rows are other runs' measurements, kept in their own folders."""
     path = (out_dir or RESULTS) / f"{name}.json"
     m = meta() | extra_meta | {"complete": complete}
     mine = {m["device"]} | {r.get("device") for r in rows}
@@ -100,6 +103,8 @@ def write_results(name: str, rows: list[dict], out_dir: Path | None = None,
         new = {key(r) for r in rows} if key else set()
         try:
             old = json.loads(path.read_text())
+            if old.get("meta", {}).get("assembled_by"):  # a file assembled from other runs
+                old = {}  # (experiments.assemble_results): a run's own rows replace it whole
             kept = [r for r in old.get("rows", []) if r.get("device") not in mine
                     or (key and key(r) not in new)]
             runs = [x for x in old.get("meta", {}).get("runs", [])

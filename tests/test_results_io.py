@@ -77,3 +77,16 @@ def test_centroidal_key_joins_rows_that_ran_the_same_program(tmp_path):
     gpu = dict(device="NVIDIA H100", gait="jump", batch=4096, warm=True, lockstep_iters=32)
     assert KEY(gpu | {"matmul_precision": "highest"}) != KEY(gpu)
     assert KEY(gpu | {"straggler_chunk": 0.125}) != KEY(gpu)
+
+
+def test_a_run_replaces_an_assembled_file_whole(tmp_path):
+    """Rows that experiments.assemble_results gathered from other runs' folders are not
+    merged with a run's own: the run's rows replace the file."""
+    path = tmp_path / "eval_success.json"
+    path.write_text(json.dumps({"meta": {"assembled_by": "experiments.assemble_results",
+                                         "runs": []},
+                                "rows": [dict(device="NVIDIA H100", gait="trot", source="x")]}))
+    write_results("eval_success", [dict(device=device_name(), gait="jump")], tmp_path)
+    data = json.loads(path.read_text())
+    assert [r["gait"] for r in data["rows"]] == ["jump"]
+    assert "assembled_by" not in data["meta"]
