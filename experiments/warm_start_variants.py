@@ -32,6 +32,10 @@ its trial iteration counted), against cold solves of its own replans. --closed-l
 runs the expert in closed loop in MJX for R replans per gait (--closed-loop-gaits) with
 and without the periodic start and re-solves replans 40..R-1 cold from the rollout's own
 states.
+--closed-loop-batch B runs B robots from env.reset's perturbed starts in one batched closed
+loop, as data collection does, with and without the periodic start (rows closed_loop_batch_*:
+mean iterations and the batch's largest per replan, which a vmapped solve waits for). A run
+of some sections keeps the JSON's rows of the others.
 It also gives, per
 replan, the largest distance (max over intervals of the per-interval norm) of the
 shifted and of zero multipliers from those of a solution of the same problem converged 100x
@@ -51,13 +55,18 @@ SPEED = {"trot": 0.5, "jump": 0.3, "bound": 0.3}
 
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--gaits", nargs="+", default=["trot", "jump"], choices=list(SPEED))
+    p.add_argument("--gaits", nargs="*", default=["trot", "jump"], choices=list(SPEED),
+                   help="gaits of the start-variant section (none: skip it)")
     p.add_argument("--replans", type=int, default=10, help="replans; the first 4 are left out")
     p.add_argument("--steady", type=int, default=60,
                    help="replans of the steady-trot section (0: none)")
     p.add_argument("--closed-loop", type=int, default=100,
                    help="replans of the closed-loop MJX section, per gait (0: none)")
     p.add_argument("--closed-loop-gaits", nargs="+", default=["trot", "jump", "bound"])
+    p.add_argument("--closed-loop-batch", type=int, default=0, metavar="B",
+                   help="also run B robots from perturbed resets in one batched closed loop "
+                        "per --closed-loop-gaits gait, with and without the periodic start "
+                        "(0: not)")
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
 
@@ -181,8 +190,11 @@ def main(argv=None) -> None:
     if args.closed_loop > 0:
         for name in args.closed_loop_gaits:
             rows += closed_loop(name, args.closed_loop)
-    if not args.no_write:
-        print("wrote", write_results("warm_start_variants", rows))
+    if args.closed_loop_batch > 0:
+        for name in args.closed_loop_gaits:
+            rows += closed_loop_batch(name, args.closed_loop_batch, max(args.closed_loop, 60))
+    if not args.no_write:  # a run of some sections keeps the other sections' rows
+        print("wrote", write_results("warm_start_variants", rows, keys=("gait", "start")))
 
 
 def steady_trot(n_replans: int, speed: float = 0.5, first: int = 20) -> list[dict]:
@@ -293,6 +305,45 @@ def closed_loop(name: str, n_replans: int, first: int = 40) -> list[dict]:
         print(f"{name:>5} {start:>22} replans {first}..{n_replans - 1}: mean {m:.2f}, cold "
               f"{mc:.2f}, x cold {m / mc:.3f}{', FELL' if rows[-1]['failed'] else ''}",
               flush=True)
+    return rows
+
+
+def closed_loop_batch(name: str, batch: int, n_replans: int, first: int = 20) -> list[dict]:
+    """The expert's batched closed loop, as data collection runs it: `batch` robots from
+    env.reset's perturbed starts in one vmapped rollout, with the periodic start and with
+    the shifted start alone. A vmapped ADMM runs until its last problem stops, so besides
+    the mean iterations per replan the rows give the batch's largest per replan (mean over
+    replans first..n_replans-1): what the batch waits for."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from centroidal import mpc as MPC
+    from experiments.results_io import device_name
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    speed = {"trot": 0.5, "bound": 0.3}.get(name, 0.0)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), batch))
+    cmd = jnp.tile(jnp.array([speed, 0.0, 0.0]), (batch, 1))
+    rows = []
+    for periodic in (True, False):
+        t0 = time.perf_counter()
+        ex = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=periodic))
+        roll = jax.jit(jax.vmap(lambda s, c: ex.rollout(s, ex.blank(s, c), c, n_replans, 50)))
+        _, _, traj = jax.block_until_ready(roll(states, cmd))
+        it = np.asarray(traj.admm_iters)[:, first:]  # (batch, replans)
+        start = "closed_loop_batch_" + ("periodic" if periodic else "shifted")
+        rows.append({"device": device_name(), "gait": name, "start": start, "batch": batch,
+                     "speed": speed, "replans": f"{first}..{n_replans - 1}",
+                     "iters_mean": round(float(it.mean()), 2),
+                     "batch_max_iters_mean": round(float(it.max(0).mean()), 2),
+                     "failed_fraction": float(np.asarray(traj.failed[:, -1]).mean()),
+                     "seconds": round(time.perf_counter() - t0, 1)})
+        r = rows[-1]
+        print(f"{name:>5} {start:>26} batch {batch}, replans {first}..{n_replans - 1}: mean "
+              f"{r['iters_mean']:.2f}, the batch's largest {r['batch_max_iters_mean']:.2f} per "
+              f"replan, failed {r['failed_fraction']:.0%}", flush=True)
     return rows
 
 
