@@ -134,3 +134,15 @@ def test_knee_limit_penalises_knees_near_straight_or_flipped(env):
     q2 = q.at[W.KNEES].set(jnp.array([-0.1, 0.5, 0.2, -0.4]))
     np.testing.assert_allclose(W.knee_violation(q2, 0.3), [0.2, 0.8, 0.1, 0.7], atol=1e-6)
     assert W.default_weights("jump").knee_limit > 0 and W.default_weights("trot").knee_limit == 0
+
+
+def test_periodic_start_defaults_to_the_gaits_setting(env):
+    """On for the trot only (it cost the jump expert robustness); an explicit value wins;
+    the dataset manifest records it (Expert.parameters)."""
+    on = {g: MPC.Expert(env, g).periodic_start for g in ("trot", "jump", "bound", "walk")}
+    assert on == {"trot": True, "jump": False, "bound": False, "walk": False}
+    jump = MPC.Expert(env, MPC.ExpertConfig(gait="jump", periodic_start=True))
+    assert jump.periodic_start and jump.period_knots > 0
+    trot = MPC.Expert(env, MPC.ExpertConfig(gait="trot", periodic_start=False))
+    assert trot.period_knots == 0 and trot.parameters()["periodic_start"] is False
+    assert MPC.Expert(env, "jump").period_knots == 0
