@@ -39,7 +39,8 @@ from mjx_solo.validate import check_array
 _PUSH_OFF = {"jump": "feedforward"}
 # periodic_start: where ExpertConfig leaves it None. On for the trot only: from 48
 # perturbed evaluation starts (learning.evaluate, 5 s, 2-core CPU, 2026-12-22) the jump
-# expert stood in 36 with it and in 47 with the shifted start alone, the same starts; the
+# expert stood in 37 with it and in 48 with the shifted start alone, the same starts (36 and
+# 47 in a first run; experiments.warm_start_variants --robustness); the
 # bound's closed loop does not repeat within the gate (it gains nothing). Other gaits:
 # not measured, so off.
 _PERIODIC = {"trot": True}

@@ -36,6 +36,9 @@ states.
 loop, as data collection does, with and without the periodic start (rows closed_loop_batch_*:
 mean iterations and the batch's largest per replan, which a vmapped solve waits for). A run
 of some sections keeps the JSON's rows of the others.
+--robustness N runs the expert from the first N of the evaluation's perturbed starts
+(learning.evaluate, --robustness-seconds each) with and without the periodic start, the
+same starts both ways (rows robustness_*: success rate and fall times).
 It also gives, per
 replan, the largest distance (max over intervals of the per-interval norm) of the
 shifted and of zero multipliers from those of a solution of the same problem converged 100x
@@ -67,6 +70,10 @@ def parse(argv=None) -> argparse.Namespace:
                    help="also run B robots from perturbed resets in one batched closed loop "
                         "per --closed-loop-gaits gait, with and without the periodic start "
                         "(0: not)")
+    p.add_argument("--robustness", type=int, default=0, metavar="N",
+                   help="also run the expert from N evaluation starts with and without the "
+                        "periodic start, per --closed-loop-gaits gait (0: not)")
+    p.add_argument("--robustness-seconds", type=float, default=5.0)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
 
@@ -193,6 +200,9 @@ def main(argv=None) -> None:
     if args.closed_loop_batch > 0:
         for name in args.closed_loop_gaits:
             rows += closed_loop_batch(name, args.closed_loop_batch, max(args.closed_loop, 60))
+    if args.robustness > 0:
+        for name in args.closed_loop_gaits:
+            rows += robustness(name, args.robustness, args.robustness_seconds)
     if not args.no_write:  # a run of some sections keeps the other sections' rows
         print("wrote", write_results("warm_start_variants", rows, keys=("gait", "start")))
 
@@ -344,6 +354,40 @@ def closed_loop_batch(name: str, batch: int, n_replans: int, first: int = 20) ->
         print(f"{name:>5} {start:>26} batch {batch}, replans {first}..{n_replans - 1}: mean "
               f"{r['iters_mean']:.2f}, the batch's largest {r['batch_max_iters_mean']:.2f} per "
               f"replan, failed {r['failed_fraction']:.0%}", flush=True)
+    return rows
+
+
+
+def robustness(name: str, episodes: int, seconds: float) -> list[dict]:
+    """The expert from the evaluation's perturbed starts (learning.evaluate: nominal points
+    of the gait's default expert, seed 12345), with the periodic start and with the shifted
+    start alone, the same starts both ways: success rate and fall times."""
+    import numpy as np
+
+    from centroidal import mpc as MPC
+    from experiments.results_io import device_name
+    from learning import evaluate as E
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    cfg = E.EvalConfig(gait=name, episodes=episodes, seconds=seconds)
+    starts = E.perturbed_starts(env, E.nominal_points(env, name), cfg)
+    rows = []
+    for periodic in (True, False):
+        t0 = time.perf_counter()
+        ex = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=periodic))
+        log = E.run_expert(ex, starts, seconds, cfg.command)
+        m = E.episode_metrics(log, starts["t0"], seconds, cfg.resolved().velocity)
+        r = E.summarize(m, starts["valid"])
+        start = "robustness_" + ("periodic" if periodic else "shifted")
+        rows.append({"device": device_name(), "gait": name, "start": start,
+                     "episodes": episodes, "seconds_each": seconds, "n": r["n"],
+                     "success_rate": r["success_rate"], "fall_time_s": r["fall_time_s"],
+                     "falls_s": sorted(round(float(x), 2) for x in m["fall_time"]
+                                       if np.isfinite(x)),
+                     "seconds": round(time.perf_counter() - t0, 1)})
+        print(f"{name:>5} {start:>22}: {r['success_rate']:.1%} of {r['n']} stood "
+              f"{seconds:g} s, falls at {rows[-1]['falls_s']}", flush=True)
     return rows
 
 
