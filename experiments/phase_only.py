@@ -33,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from learning import actions
+from learning.controllers import gains_torque, gains_vector
 
 SPACES = actions.SPACES
 
@@ -47,7 +48,7 @@ class PhaseTable:
     period: float = struct.field(pytree_node=False)
     action_space: str = struct.field(pytree_node=False)
     table: jax.Array  # (P, action_dim)
-    gains: jax.Array  # (4,) eq. 4 kp, kd; eq. 3 kp, kd
+    gains: jax.Array  # (4,) controllers.gains_vector: eq. 4 kp, kd; eq. 3 kp, kd
 
     def init(self, env_state, phase):
         del env_state, phase
@@ -57,13 +58,9 @@ class PhaseTable:
         del meas
         n = self.table.shape[0]
         a = self.table[jnp.mod(jnp.round(phase * n).astype(jnp.int32), n)]  # as tables()
-        g = self.gains
-        tau = actions.action_to_torque(self.action_space, a, env_state.data.qpos[7:],
-                                       env_state.data.qvel[6:],
-                                       torque_limit=self.env.torque_limit,
-                                       pd_gains=actions.PDGains(g[0], g[1]),
-                                       tracking_gains=actions.PDGains(g[2], g[3]))
-        return tau, carry
+        d = env_state.data
+        return gains_torque(self.env, self.action_space, self.gains, a, d.qpos[7:],
+                            d.qvel[6:]), carry
 
 
 def record_expert(env, gait: str, starts: dict, seconds: float, command):
@@ -137,8 +134,8 @@ def run_gait(env, gait: str, episodes: int, seconds: float, record_seconds: floa
     tabs, l1 = tables(recs, rec_starts["t0"], g.period, env.dt, skip, keep)
     print(f"[{gait}] {int(keep.sum())} episodes kept; phase-only L1 (std units): "
           + ", ".join(f"{s} {l1[s]:.3f}" for s in SPACES), flush=True)
-    gains = jnp.array([actions.PDGains().kp, actions.PDGains().kd, g.kp, g.kd], jnp.float32)
-    ctrls = {s: PhaseTable(env, g.period, s, jnp.asarray(tabs[s]), gains) for s in SPACES}
+    ctrls = {s: PhaseTable(env, g.period, s, jnp.asarray(tabs[s]), gains_vector(gait))
+             for s in SPACES}
     cfg = E.EvalConfig(gait=gait, episodes=episodes, seconds=seconds)
     res = E.evaluate(env, ctrls, cfg, points=points, mesh=mesh, mixed=False,
                      progress=lambda m: print(f"[{gait}] {m}", flush=True))

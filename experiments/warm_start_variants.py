@@ -54,6 +54,7 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 SPEED = {"trot": 0.5, "jump": 0.3, "bound": 0.3}
+CLOSED_LOOP_SPEED = {"trot": 0.5, "bound": 0.3}  # the closed-loop sections: the jump in place
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -291,7 +292,7 @@ def closed_loop(name: str, n_replans: int, first: int = 40) -> list[dict]:
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    speed = {"trot": 0.5, "bound": 0.3}.get(name, 0.0)
+    speed = CLOSED_LOOP_SPEED.get(name, 0.0)
     cmd = jnp.array([speed, 0.0, 0.0])
     s0 = env.reset(jax.random.PRNGKey(0))
     rows = []
@@ -333,7 +334,7 @@ def closed_loop_batch(name: str, batch: int, n_replans: int, first: int = 20) ->
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    speed = {"trot": 0.5, "bound": 0.3}.get(name, 0.0)
+    speed = CLOSED_LOOP_SPEED.get(name, 0.0)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), batch))
     cmd = jnp.tile(jnp.array([speed, 0.0, 0.0]), (batch, 1))
     rows = []
@@ -355,7 +356,6 @@ def closed_loop_batch(name: str, batch: int, n_replans: int, first: int = 20) ->
               f"{r['iters_mean']:.2f}, the batch's largest {r['batch_max_iters_mean']:.2f} per "
               f"replan, failed {r['failed_fraction']:.0%}", flush=True)
     return rows
-
 
 
 def robustness(name: str, episodes: int, seconds: float) -> list[dict]:

@@ -107,12 +107,21 @@ class Controller:
                 est, a = carry["estimate"], networks.apply(self.end_to_end, x)
             carry = dict(hist=hist, first=jnp.array(False), estimate=est)
             q_j, v_j = meas[6:18], meas[18:30]
-        g = self.gains
-        tau = actions.action_to_torque(self.action_space, a, q_j, v_j,
-                                       torque_limit=self.env.torque_limit,
-                                       pd_gains=actions.PDGains(g[0], g[1]),
-                                       tracking_gains=actions.PDGains(g[2], g[3]))
-        return tau, carry
+        return gains_torque(self.env, self.action_space, self.gains, a, q_j, v_j), carry
+
+
+def gains_vector(gait: str, pd_gains: actions.PDGains = actions.PDGains()) -> jax.Array:
+    """(4,) [kp, kd] of eq. 4 (pd_gains), [kp, kd] of the gait's eq. 3: Controller.gains."""
+    g = get_gait(gait)
+    return jnp.array([pd_gains.kp, pd_gains.kd, g.kp, g.kd], jnp.float32)
+
+
+def gains_torque(env: SoloEnv, space: str, gains, a, q_j, v_j):
+    """The torque (12,) of action a in `space` with a gains_vector, clipped to the env's
+    limit (actions.action_to_torque)."""
+    return actions.action_to_torque(space, a, q_j, v_j, torque_limit=env.torque_limit,
+                                    pd_gains=actions.PDGains(gains[0], gains[1]),
+                                    tracking_gains=actions.PDGains(gains[2], gains[3]))
 
 
 def with_gains(ctrl: Controller, pd: actions.PDGains | None = None,
@@ -187,7 +196,7 @@ def make_controller(env: SoloEnv, gait: str, kind: str, action_space: str = "pd"
         raise ValueError(f"unknown controller kind {kind!r}; valid ones are {list(KINDS)}")
     na = actions.action_dim(action_space)
     c = Controller(env, kind, g.period, action_space,
-                   gains=jnp.array([pd_gains.kp, pd_gains.kd, g.kp, g.kd], jnp.float32))
+                   gains=gains_vector(gait, pd_gains))
     if kind in ("state", "estimator"):
         if policy is None:
             raise ValueError(f"the {kind!r} controller needs a policy network")
