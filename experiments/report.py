@@ -174,6 +174,10 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             total, devs = pipeline_seconds(st)
             out.append(f"| all | whole pipeline (the stages above, a shared one once) | "
                        f"{', '.join(devs)} | {total:.0f} |")
+            if len(devs) > 1:  # a pipeline continued on another machine: each one's part
+                out += [f"| all | the stages that ran on {d} | {d} | "
+                        f"{pipeline_seconds([r for r in st if r['device'] == d])[0]:.0f} |"
+                        for d in devs]
         out.append("")
     pu = _rows(results, "push_recovery")
     if pu:

@@ -213,6 +213,23 @@ def test_report_judges_the_c_export_against_50_us(tmp_path, slowest, verdict):
             f"{slowest:.1f} µs (slowest) | {verdict} |") in text
 
 
+def test_report_splits_a_pipeline_continued_on_another_machine(tmp_path):
+    """A run whose later stages ran elsewhere (a GPU's collect and train, a CPU's
+    evaluate): the whole-pipeline total, a shared stage once, and each machine's part."""
+    gpu, cpu = "NVIDIA H100 80GB HBM3", "cpu (2 cores)"
+    rows = [dict(gait=g, stage="collect", device=gpu, seconds=100.0) for g in ("trot", "bound")]
+    rows += [dict(gait=g, stage="train", device=gpu, seconds=700.0, shared_with=["trot", "bound"])
+             for g in ("trot", "bound")]
+    rows += [dict(gait="trot", stage="evaluate", device=gpu, seconds=150.0),
+             dict(gait="bound", stage="evaluate", device=cpu, seconds=2000.0)]
+    (tmp_path / "pipeline_stages.json").write_text(json.dumps({"rows": rows}))
+    text = report.write(tmp_path, tmp_path, gaits=["trot", "bound"]).read_text()
+    assert f"| all | whole pipeline (the stages above, a shared one once) | {gpu}, {cpu} | 3050 |" \
+        in text
+    assert f"| all | the stages that ran on {gpu} | {gpu} | 1050 |" in text
+    assert f"| all | the stages that ran on {cpu} | {cpu} | 2000 |" in text
+
+
 def test_side_by_side_trainings_die_with_their_parent():
     """reproduce's training processes set their parent-death signal themselves
     (learning.cli.die_with_parent: no preexec_fn between fork and exec of a JAX
