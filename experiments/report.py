@@ -51,6 +51,12 @@ def _shared(row: dict) -> str:
     return f" (together with {', '.join(row['shared_with'])})" if row.get("shared_with") else ""
 
 
+def _compiles(row: dict) -> str:
+    """A stage's JAX compile time (reproduce.CompileClock; a train stage's seconds are
+    its epochs' and leave its compiles out)."""
+    return f", compiles {row['compile_s']:.0f} s" if "compile_s" in row else ""
+
+
 def pipeline_seconds(rows) -> tuple[float, list[str]]:
     """The wall time of pipeline_stages rows, a stage shared by several gaits (their
     networks trained together) counted once, and the devices they ran on."""
@@ -165,7 +171,7 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     if tt or st:
         out += ["## Wall time", "", "| gait | stage / network | device | seconds |",
                 "|---|---|---|---|"]
-        out += [f"| {r['gait']} | {r['stage']}{_shared(r)} | {r['device']} | "
+        out += [f"| {r['gait']} | {r['stage']}{_shared(r)}{_compiles(r)} | {r['device']} | "
                 f"{r['seconds']:.0f} |" for r in st]
         out += [f"| {r['gait']} | train {r['network']} ({r['epochs']} epochs, "
                 f"{r['samples']:,} samples){_shared(r)} | {r['device']} | {r['seconds']:.0f} |"

@@ -382,6 +382,40 @@ def log(msg: str) -> None:
     print(time.strftime("[%H:%M:%S] ") + msg, flush=True)
 
 
+# JAX's compile events (jax.monitoring): tracing, lowering and the backend's compile of a
+# program; a stage's sum of them is its marker's compile_s (a cache hit costs a trace only)
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+
+class CompileClock:
+    """Seconds this process spent compiling JAX programs (COMPILE_EVENTS), so a stage's
+    wall time can be split into compiles and runs. Training in side processes
+    (--train-procs) is not counted."""
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def __call__(self, event: str, duration: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            self.seconds += float(duration)
+
+
+_CLOCK: CompileClock | None = None
+
+
+def compile_clock() -> CompileClock:
+    """The process's CompileClock, registered with jax.monitoring on first use."""
+    global _CLOCK
+    if _CLOCK is None:
+        from jax import monitoring
+
+        _CLOCK = CompileClock()
+        monitoring.register_event_duration_secs_listener(_CLOCK)
+    return _CLOCK
+
+
 # ---------------------------------------------------------------------- stages
 def stage_collect(run: Run, gait: str) -> dict:
     from learning import cli
@@ -858,6 +892,8 @@ def write_results(run: Run) -> None:
                 continue
             row = dict(gait=g, stage=stage, device=info.get("device", dev),
                        seconds=round(info["seconds"], 1))
+            if "compile_s" in info:  # markers from before: none
+                row["compile_s"] = info["compile_s"]
             if info.get("shared_with"):  # one time for these gaits together (count once)
                 row["shared_with"] = info["shared_with"]
             tables["pipeline_stages"].append(row)
@@ -905,6 +941,7 @@ def main(argv=None) -> None:
     from experiments.results_io import device_name
 
     dev = device_name()
+    clock = compile_clock()
     log(f"reproduce ({'quick' if run.quick else 'paper scale'}): gaits {run.gaits}, "
         f"stages {args.stages}, device {dev}, work {run.work}")
     t_all = time.perf_counter()
@@ -928,12 +965,18 @@ def main(argv=None) -> None:
             if g not in todo:
                 log(f"{g}: {stage} already done ({run.marker(g, stage)})")
         shared = tuple(todo) if stage == "train" and run.group_gaits and len(todo) > 1 else ()
+        shared_compile = 0.0
         if shared:
+            c0 = clock.seconds
             train_gaits_together(run, list(shared))
+            shared_compile = clock.seconds - c0
         for g in todo:
             log(f"{g}: {stage} ...")
+            c0 = clock.seconds
             info = (stage_train(run, g, shared) if shared else STAGE_FNS[stage](run, g))
             info["device"] = dev
+            # a shared stage's compiles, like its seconds, in every gait's marker
+            info["compile_s"] = round(clock.seconds - c0 + shared_compile, 1)
             run.finish(g, stage, info)
             log(f"{g}: {stage} done in {info['seconds']:.0f} s")
             write_results(run)

@@ -313,3 +313,20 @@ def test_group_gaits_trains_every_gait_together_and_counts_the_time_once(tmp_pat
     assert len(tr) == 2 and tr[0]["seconds"] == tr[1]["seconds"] > 0
     total, _ = report.pipeline_seconds(rows)
     assert total == pytest.approx(2.0 + 2.0 + tr[0]["seconds"], abs=0.2)
+    # the shared training's compiles (the groups' epoch programs), in each gait's row
+    assert tr[0]["compile_s"] == tr[1]["compile_s"] > 0
+
+
+def test_compile_clock_counts_a_new_program_and_not_a_cached_call():
+    import jax
+    import jax.numpy as jnp
+
+    clock = reproduce.compile_clock()
+    assert reproduce.compile_clock() is clock  # one listener per process
+    f = jax.jit(lambda x: jnp.cos(x) * 3.0 + x)
+    x, y = jnp.arange(7.0), jnp.ones(7)
+    c0 = clock.seconds
+    f(x).block_until_ready()
+    c1 = clock.seconds
+    f(y).block_until_ready()  # the same program: no compile
+    assert c1 > c0 and clock.seconds == c1
