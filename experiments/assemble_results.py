@@ -3,10 +3,11 @@
     python -m experiments.assemble_results
 
 A paper-scale `experiments.reproduce` on one GPU writes experiments/results/{eval_success,
-push_recovery, timing}.json itself. Until one run has produced every row, this script
-gathers the newest paper-scale measurement of each row from the run folders under
-experiments/results/ (each written by its own reproduce or learning.cli call), and
-writes:
+push_recovery, timing}.json itself. Where a run went on elsewhere (another folder, another
+machine) or only some runs hold the rows, this script gathers the paper-scale measurement
+of each row from the run folders under experiments/results/ (each written by its own
+reproduce or learning.cli call; by default h100_paper, the one run of all three gaits),
+and writes:
 
 - eval_success.json: one row per (gait, action_space, input); a later --eval source
   replaces an earlier one's row of the same key (e.g. gpu_bound_floor's retrained bound
@@ -34,9 +35,13 @@ TABLES = {  # name: (key fields, the file names a source may hold it under)
     "push_recovery": (("gait", "action_space", "input", "direction_deg"), ("push_recovery",)),
     "timing": (("gait", "what", "device"), ("timing", "compute_time")),
 }
-DEFAULTS = {"eval_success": ["gpu_paper", "gpu_bound_floor"],
-            "push_recovery": ["gpu_bound_floor"],
-            "timing": ["cpu_matrix", "gpu_bound_floor"]}
+# h100_paper: one reproduction of all three gaits from the same networks (2026-12-22;
+# collect, train and trot's and jump's evaluate and push on an H100, the rest on the
+# 2-core CPU). Earlier: --eval gpu_paper gpu_bound_floor --push gpu_bound_floor
+# --timing cpu_matrix gpu_bound_floor (networks trained separately, partly lost)
+DEFAULTS = {"eval_success": ["h100_paper"],
+            "push_recovery": ["h100_paper"],
+            "timing": ["h100_paper"]}
 
 
 def _load(path: Path) -> dict:
