@@ -52,7 +52,7 @@ def _shared(row: dict) -> str:
 
 
 def _compiles(row: dict) -> str:
-    """A stage's JAX compile time (reproduce.CompileClock; a train stage's seconds are
+    """A stage's XLA compile time (reproduce.CompileClock; a train stage's seconds are
     its epochs' and leave its compiles out)."""
     return f", compiles {row['compile_s']:.0f} s" if "compile_s" in row else ""
 

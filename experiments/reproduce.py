@@ -382,17 +382,17 @@ def log(msg: str) -> None:
     print(time.strftime("[%H:%M:%S] ") + msg, flush=True)
 
 
-# JAX's compile events (jax.monitoring): tracing, lowering and the backend's compile of a
-# program; a stage's sum of them is its marker's compile_s (a cache hit costs a trace only)
-COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
-                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                  "/jax/core/compile/backend_compile_duration")
+# JAX's event (jax.monitoring) for XLA's compile of one program; a stage's sum of them is
+# its marker's compile_s. Tracing and lowering are left out: a jit traced inside another
+# reports its trace inside the outer one's (a quick collect stage summed 99 s of events
+# in 98 s of wall time with them). A persistent-cache hit compiles nothing.
+COMPILE_EVENTS = ("/jax/core/compile/backend_compile_duration",)
 
 
 class CompileClock:
-    """Seconds this process spent compiling JAX programs (COMPILE_EVENTS), so a stage's
-    wall time can be split into compiles and runs. Training in side processes
-    (--train-procs) is not counted."""
+    """Seconds this process spent in XLA compiles (COMPILE_EVENTS), so a stage's wall
+    time can be split into compiles and runs. Training in side processes (--train-procs)
+    is not counted."""
 
     def __init__(self):
         self.seconds = 0.0
