@@ -248,11 +248,12 @@ def closed_loop_latency(name: str, n_replans: int, repeats: int, first: int = 40
     from centroidal import admm
     from centroidal import mpc as MPC
     from experiments.results_io import device_name
+    from learning.collect import DEFAULT_VELOCITY
     from mjx_solo import cpu_runtime
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    cmd = jnp.array([{"trot": 0.5, "bound": 0.3}.get(name, 0.0), 0.0, 0.0])
+    cmd = jnp.array([DEFAULT_VELOCITY.get(name, 0.0), 0.0, 0.0])  # the jump in place
     ex = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=True))
     alone = MPC.Expert(env, MPC.ExpertConfig(gait=name, periodic_start=False))
     period = jax.jit(lambda s, mpc: ex.rollout(s, mpc, cmd, 1, 50)[:2])

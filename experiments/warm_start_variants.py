@@ -54,7 +54,6 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 SPEED = {"trot": 0.5, "jump": 0.3, "bound": 0.3}
-CLOSED_LOOP_SPEED = {"trot": 0.5, "bound": 0.3}  # the closed-loop sections: the jump in place
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -289,10 +288,11 @@ def closed_loop(name: str, n_replans: int, first: int = 40) -> list[dict]:
     from centroidal import admm
     from centroidal import mpc as MPC
     from experiments.results_io import device_name
+    from learning.collect import DEFAULT_VELOCITY
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    speed = CLOSED_LOOP_SPEED.get(name, 0.0)
+    speed = DEFAULT_VELOCITY.get(name, 0.0)  # as data collection: the jump in place
     cmd = jnp.array([speed, 0.0, 0.0])
     s0 = env.reset(jax.random.PRNGKey(0))
     rows = []
@@ -331,10 +331,11 @@ def closed_loop_batch(name: str, batch: int, n_replans: int, first: int = 20) ->
 
     from centroidal import mpc as MPC
     from experiments.results_io import device_name
+    from learning.collect import DEFAULT_VELOCITY
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    speed = CLOSED_LOOP_SPEED.get(name, 0.0)
+    speed = DEFAULT_VELOCITY.get(name, 0.0)  # as data collection: the jump in place
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), batch))
     cmd = jnp.tile(jnp.array([speed, 0.0, 0.0]), (batch, 1))
     rows = []
