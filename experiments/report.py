@@ -57,16 +57,31 @@ def _compiles(row: dict) -> str:
     return f", compiles {row['compile_s']:.0f} s" if "compile_s" in row else ""
 
 
-def pipeline_seconds(rows) -> tuple[float, list[str]]:
+def pipeline_seconds(rows, phases=()) -> tuple[float, list[str]]:
     """The wall time of pipeline_stages rows, a stage shared by several gaits (their
-    networks trained together) counted once, and the devices they ran on."""
-    seen, total = set(), 0.0
+    networks trained together) counted once, and the devices they ran on. phases:
+    pipeline_phases rows (reproduce --gait-procs), each the wall clock of stages that ran
+    side by side: their stages count through it, not one by one."""
+    names = {p["phase"] for p in phases}
+    seen, total = set(), float(sum(p["seconds"] for p in phases))
     for r in rows:
+        if r.get("phase") in names:
+            continue
         key = (r["stage"], tuple(r["shared_with"])) if r.get("shared_with") else id(r)
         if key not in seen:
             seen.add(key)
             total += float(r["seconds"])
-    return total, sorted({r["device"] for r in rows})
+    return total, sorted({r["device"] for r in [*rows, *phases]})
+
+
+def _phase_row(p: dict) -> str:
+    """A pipeline_phases row of the wall-time table: stages of several gaits side by side
+    in processes (reproduce --gait-procs), or the training in the parent process."""
+    what = ", ".join(p["stages"])
+    if p["stages"] != ["train"]:
+        what += f" side by side ({p['procs']} processes at a time on the accelerator)"
+    what += ", wall clock" + ("" if p.get("complete", True) else ", interrupted")
+    return f"| {', '.join(p['gaits'])} | {what} | {p['device']} | {p['seconds']:.0f} |"
 
 
 def classify(rate: float | None) -> str:
@@ -168,7 +183,7 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
         out.append("")
     tt = _rows(results, "train_time")
     st = _rows(results, "pipeline_stages")
-    if tt or st:
+    if tt or st or _rows(results, "pipeline_phases"):
         out += ["## Wall time", "", "| gait | stage / network | device | seconds |",
                 "|---|---|---|---|"]
         out += [f"| {r['gait']} | {r['stage']}{_shared(r)}{_compiles(r)} | {r['device']} | "
@@ -176,14 +191,17 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
         out += [f"| {r['gait']} | train {r['network']} ({r['epochs']} epochs, "
                 f"{r['samples']:,} samples){_shared(r)} | {r['device']} | {r['seconds']:.0f} |"
                 for r in tt]
-        if st:
-            total, devs = pipeline_seconds(st)
-            out.append(f"| all | whole pipeline (the stages above, a shared one once) | "
-                       f"{', '.join(devs)} | {total:.0f} |")
+        ph = _rows(results, "pipeline_phases")
+        out += [_phase_row(p) for p in ph]
+        if st or ph:
+            total, devs = pipeline_seconds(st, ph)
+            how = "the phases above, side by side" if ph else "the stages above, a shared one once"
+            out.append(f"| all | whole pipeline ({how}) | {', '.join(devs)} | {total:.0f} |")
             if len(devs) > 1:  # a pipeline continued on another machine: each one's part
-                out += [f"| all | the stages that ran on {d} | {d} | "
-                        f"{pipeline_seconds([r for r in st if r['device'] == d])[0]:.0f} |"
-                        for d in devs]
+                for d in devs:
+                    part = pipeline_seconds([r for r in st if r["device"] == d],
+                                            [p for p in ph if p["device"] == d])[0]
+                    out.append(f"| all | the stages that ran on {d} | {d} | {part:.0f} |")
         out.append("")
     pu = _rows(results, "push_recovery")
     if pu:

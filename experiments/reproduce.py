@@ -178,17 +178,26 @@ def parse(argv=None) -> argparse.Namespace:
                    help="override the training epochs: N for every gait, GAIT=N for one")
     p.add_argument("--train-procs", type=int, default=1,
                    help="train this many networks side by side in processes (a GPU: 5)")
+    p.add_argument("--gait-procs", type=int, default=1,
+                   help="run the gaits' collections side by side in this many processes, "
+                        "and after the training their evaluate, push and dagger stages, "
+                        "with the timing stage of all gaits beside them in a CPU-only "
+                        "process (logs WORK/logs; each phase's wall clock in "
+                        "RESULTS/pipeline_phases.json). On one GPU the processes share it: "
+                        "what runs side by side is one gait's compiles and host work beside "
+                        "another's GPU work. 1: one stage after another in this process")
+    p.add_argument("--no-results", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--group-policies", action="store_true",
                    help="train the torque, structured and PD policies of a gait as one "
                         "vmapped group (learning.train_group: the same updates up to float "
                         "rounding, about one policy's time for three on a GPU)")
     p.add_argument("--group-gaits", action="store_true",
                    help="train the networks of every gait together (implies "
-                        "--group-policies): the policies of all gaits as one vmapped group, "
-                        "the estimators as one and the end-to-end networks as one "
-                        "(learning.train_group; each member on its own gait's data, with its "
-                        "own input noise and learning-rate schedule); the gaits need the same "
-                        "--epochs")
+                        "--group-policies): all of them, the policies, estimators and "
+                        "end-to-end networks of every gait, as one jitted step "
+                        "(learning.train_group.train_all; each member on its own gait's data, "
+                        "with its own input noise and learning-rate schedule); the gaits need "
+                        "the same --epochs")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
     p.add_argument("--input-noise", nargs="+", default=["0.0"], metavar="[GAIT=]X",
@@ -262,6 +271,10 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
+        self.gait_procs = int(getattr(args, "gait_procs", 1))
+        if self.gait_procs < 1:
+            raise ValueError(f"--gait-procs must be >= 1, got {self.gait_procs}")
+        self.write = not getattr(args, "no_results", False)
         self.group_gaits = bool(args.group_gaits)
         self.group_policies = bool(args.group_policies) or self.group_gaits
         if self.group_policies and self.train_procs > 1:
@@ -495,30 +508,27 @@ def _trained(run: Run, members) -> bool:
 
 
 def train_gaits_together(run: Run, gaits) -> None:
-    """--group-gaits: the networks of every gait in three vmapped groups (learning.
-    train_group), the policies of all gaits, the estimators, the end-to-end networks; each
-    member on its own gait's data, saved to WORK/GAIT/nets/NAME as stage_train saves it
-    (which then finds it trained and records it)."""
+    """--group-gaits: the networks of every gait as one jitted step (learning.train_group.
+    train_all: the policies, the estimators and the end-to-end networks of all gaits, 15
+    for three), each member on its own gait's data, saved to WORK/GAIT/nets/NAME as
+    stage_train saves it (which then finds it trained and records it). Networks already
+    trained are left out."""
     from learning import store
-    from learning.train_group import train_group
+    from learning.train_group import train_all
 
-    arrays = {}
-    for kind in ("policy", "estimator", "end_to_end"):
-        members = [(g, name, network, space) for g in gaits for name, network, space in NETWORKS
-                   if network == kind]
-        if _trained(run, members):
-            continue
-        for g in gaits:
-            if g not in arrays:
-                arrays[g] = store.load(run.gait_dir(g) / "data")
-        epochs = run.epochs(gaits[0])
-        log(f"{', '.join(gaits)}: train {len(members)} {kind} networks as one group "
-            f"({epochs} epochs, batch {run.scale.batch_size})")
-        train_group([run.train_config(g, n, sp) for g, _, n, sp in members],
-                    [arrays[g] for g, _, _, _ in members],
-                    [run.gait_dir(g) / "nets" / name for g, name, _, _ in members],
-                    log_every=max(1, epochs // 10),
-                    names=[f"{g}/{name}" for g, name, _, _ in members])
+    members = [(g, name, network, space) for g in gaits for name, network, space in NETWORKS
+               if not _trained(run, [(g, name, network, space)])]
+    if not members:
+        return
+    arrays = {g: store.load(run.gait_dir(g) / "data") for g in dict.fromkeys(
+        m[0] for m in members)}
+    epochs = run.epochs(gaits[0])
+    log(f"{', '.join(gaits)}: train {len(members)} networks as one jitted step ({epochs} "
+        f"epochs, batch {run.scale.batch_size})")
+    train_all([run.train_config(g, n, sp) for g, _, n, sp in members],
+              [arrays[g] for g, _, _, _ in members],
+              [run.gait_dir(g) / "nets" / name for g, name, _, _ in members],
+              log_every=max(1, epochs // 10), names=[f"{g}/{name}" for g, name, _, _ in members])
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -896,6 +906,8 @@ def write_results(run: Run) -> None:
                 row["compile_s"] = info["compile_s"]
             if info.get("shared_with"):  # one time for these gaits together (count once)
                 row["shared_with"] = info["shared_with"]
+            if info.get("phase"):  # side by side with others (--gait-procs)
+                row["phase"] = info["phase"]
             tables["pipeline_stages"].append(row)
             if stage == "evaluate":
                 tables["eval_success"] += info["rows"]
@@ -916,9 +928,210 @@ def write_results(run: Run) -> None:
                                                  samples=info["samples"],
                                                  **({"shared_with": info["shared_with"]}
                                                     if info.get("shared_with") else {})))
+    try:  # --gait-procs: the phases' wall clocks
+        tables["pipeline_phases"] = [dict(r, device=r.get("device", dev)) for r in json.loads(
+            (run.work / "phases.json").read_text()) if set(r["gaits"]) & set(run.gaits)]
+    except (FileNotFoundError, json.JSONDecodeError):
+        pass
     for name, rows in tables.items():
         if rows:
             write(name, rows, run.results)
+
+
+def run_stage(run: Run, stage: str, clock: CompileClock, dev: str, phase: str = "") -> None:
+    """One stage over every gait not done with it, in this process (a shared training:
+    once for all)."""
+    todo = [g for g in run.gaits if run.done(g, stage) is None]
+    for g in run.gaits:
+        if g not in todo:
+            log(f"{g}: {stage} already done ({run.marker(g, stage)})")
+    shared = tuple(todo) if stage == "train" and run.group_gaits and len(todo) > 1 else ()
+    shared_compile = 0.0
+    if shared:
+        c0 = clock.seconds
+        train_gaits_together(run, list(shared))
+        shared_compile = clock.seconds - c0
+    phase = phase or os.environ.get(PHASE_ENV, "")
+    for g in todo:
+        log(f"{g}: {stage} ...")
+        c0 = clock.seconds
+        info = (stage_train(run, g, shared) if shared else STAGE_FNS[stage](run, g))
+        info["device"] = os.environ.get(DEVICE_ENV) or dev
+        # a shared stage's compiles, like its seconds, in every gait's marker
+        info["compile_s"] = round(clock.seconds - c0 + shared_compile, 1)
+        if phase:  # ran side by side with others: the phase's wall clock counts
+            info["phase"] = phase
+        run.finish(g, stage, info)
+        log(f"{g}: {stage} done in {info['seconds']:.0f} s")
+        if run.write:
+            write_results(run)
+
+
+# --gait-procs: what a child process is told by its parent (reproduce.side_by_side)
+PHASE_ENV, DEVICE_ENV = "SENSORLOCO_PHASE", "SENSORLOCO_PIPELINE_DEVICE"
+# the stages after the training that a gait's process runs one after another
+GAIT_STAGES = ("evaluate", "push", "dagger")
+
+
+@dataclass
+class Job:
+    """A child process of side_by_side: a `reproduce` of some gaits and stages."""
+
+    label: str
+    gaits: list
+    stages: list
+    cmd: list
+    env: dict
+    log: Path
+    gpu: bool = True  # counts towards --gait-procs (a CPU-only one does not)
+    proc: object = None
+    file: object = None
+
+
+def _child(run: Run, base: list, phase: str, gaits, stages, dev: str, cpu: bool = False) -> Job:
+    from learning.cli import PARENT_ENV
+
+    label = f"{'+'.join(gaits)}_{'+'.join(stages)}"
+    cmd = [sys.executable, "-m", "experiments.reproduce", *base, "--gaits", *gaits,
+           "--stages", *stages, "--gait-procs", "1", "--no-results"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", XLA_PYTHON_CLIENT_PREALLOCATE="false",
+               **{PARENT_ENV: str(os.getpid()), PHASE_ENV: phase, DEVICE_ENV: dev})
+    if cpu:  # the timing stage measures on the CPU: this process leaves the GPU alone
+        env["JAX_PLATFORMS"] = "cpu"
+    return Job(label, list(gaits), list(stages), cmd, env, run.work / "logs" / f"{label}.log",
+               gpu=not cpu)
+
+
+def _last_line(path: Path) -> str:
+    lines = [ln for ln in _log_lines(path) if ln.strip()]
+    return lines[-1][:200] if lines else ""
+
+
+def run_jobs(jobs: list, procs: int, poll_s: float = 5.0, report_s: float = 60.0) -> list:
+    """Run the jobs, at most `procs` of the GPU ones at a time (the CPU ones beside them),
+    logging their starts, a line of each every report_s and their ends. Returns the
+    labels of the failed ones; an interruption (SIGTERM, Ctrl-C) stops them all (their
+    finished stages are kept: the next run resumes)."""
+    import signal
+    import subprocess
+
+    todo, running, failed = list(jobs), [], []
+    last = time.monotonic()
+    try:
+        while todo or running:
+            for j in list(todo):
+                if j.gpu and sum(r.gpu for r in running) >= procs:
+                    continue
+                todo.remove(j)
+                j.log.parent.mkdir(parents=True, exist_ok=True)
+                j.file = open(j.log, "a")
+                j.proc = subprocess.Popen(j.cmd, stdout=j.file, stderr=subprocess.STDOUT,
+                                          env=j.env)
+                running.append(j)
+                log(f"{j.label}: started (log {j.log})")
+            time.sleep(poll_s)
+            for j in list(running):
+                if j.proc.poll() is None:
+                    continue
+                j.file.close()
+                running.remove(j)
+                log(f"{j.label}: finished (exit {j.proc.returncode}) {_last_line(j.log)}")
+                if j.proc.returncode:
+                    failed.append(j.label)
+            if running and time.monotonic() - last >= report_s:
+                last = time.monotonic()
+                for j in running:
+                    log(f"{j.label}: {_last_line(j.log) or 'starting'}")
+    finally:  # interrupted: the children stop too (learning.cli.die_with_parent as well)
+        if running:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            for j in running:
+                j.proc.terminate()
+            for j in running:
+                try:
+                    j.proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    j.proc.kill()
+                    j.proc.wait()
+                j.file.close()
+    return failed
+
+
+def record_phase(run: Run, phase: str, gaits, stages, seconds: float, procs: int,
+                 complete: bool) -> None:
+    """Append a phase's wall clock to WORK/phases.json (atomically; every run's phases,
+    an interrupted one's too, as the time it took)."""
+    path = run.work / "phases.json"
+    try:
+        rows = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        rows = []
+    from experiments.results_io import device_name
+
+    rows.append(dict(phase=phase, gaits=list(gaits), stages=list(stages),
+                     seconds=round(seconds, 1), procs=procs, complete=complete,
+                     device=device_name(),
+                     ended=time.strftime("%Y-%m-%dT%H:%M:%S")))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(rows, indent=1))
+    os.replace(tmp, path)
+
+
+def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
+    """--gait-procs: three phases, each timed as one wall clock (record_phase): the gaits'
+    collections in processes side by side; the training here (with --group-gaits all
+    gaits at once); then each gait's evaluate, push and dagger stages in a process of its
+    own, and the timing stage of every gait in one CPU-only process beside them. Each
+    child is this script on its gaits and stages, writing the same stage markers (the
+    phase named in them), its log in WORK/logs; the results are written here."""
+    base = list(sys.argv[1:] if argv is None else argv)
+    phases = []
+    if "collect" in args.stages:
+        phases.append(("collect", [(g, ("collect",)) for g in run.gaits
+                                   if run.done(g, "collect") is None], ()))
+    if "train" in args.stages:
+        phases.append(("train", None, ()))
+    later = [st for st in GAIT_STAGES if st in args.stages]
+    timing = [g for g in run.gaits if "timing" in args.stages and run.done(g, "timing") is None]
+    if later or timing:
+        per_gait = [(g, tuple(st for st in later if run.done(g, st) is None)) for g in run.gaits]
+        phases.append(("+".join(later + ["timing"] * bool(timing)),
+                       [(g, st) for g, st in per_gait if st], tuple(timing)))
+    for name, per_gait, timing in phases:
+        t0, ok = time.perf_counter(), False
+        if per_gait is None:  # the training, in this process
+            gaits = [g for g in run.gaits if run.done(g, "train") is None]
+            if not gaits:
+                run_stage(run, "train", clock, dev)  # says "already done"
+                continue
+            try:
+                run_stage(run, "train", clock, dev, phase="train")
+                ok = True
+            finally:
+                record_phase(run, "train", gaits, ["train"], time.perf_counter() - t0, 1, ok)
+            continue
+        jobs = [_child(run, base, name, [g], st, dev) for g, st in per_gait]
+        if timing:
+            jobs.append(_child(run, base, name, list(timing), ["timing"], dev, cpu=True))
+        if not jobs:
+            log(f"{name}: every gait already done")
+            continue
+        log(f"{name}: {len(jobs)} processes, {run.gait_procs} at a time on the accelerator")
+        failed = []
+        try:
+            failed = run_jobs(jobs, run.gait_procs)
+            ok = not failed
+        finally:
+            record_phase(run, name, [g for g in run.gaits if any(g in j.gaits for j in jobs)],
+                         [st for st in STAGES if any(st in j.stages for j in jobs)],
+                         time.perf_counter() - t0, run.gait_procs, ok)
+            if run.write:
+                write_results(run)
+        if failed:
+            raise SystemExit(f"{name}: {', '.join(failed)} failed; see "
+                             f"{', '.join(str(run.work / 'logs' / f'{f}.log') for f in failed)}"
+                             f" (a rerun resumes)")
 
 
 def main(argv=None) -> None:
@@ -928,8 +1141,11 @@ def main(argv=None) -> None:
     # processes are stopped, and the next run resumes
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     args = parse(argv)
-    if args.train_procs > 1:  # leave the GPU's memory to the training processes
+    if args.train_procs > 1 or args.gait_procs > 1:  # the GPU's memory shared by processes
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    from learning.cli import die_with_parent
+
+    die_with_parent()  # a --gait-procs child: stops with its parent
     run = Run(args)
     import jax
 
@@ -956,31 +1172,16 @@ def main(argv=None) -> None:
                 raise SystemExit(f"{run.gait_dir(g)} holds networks trained {how}: pass "
                                  f"that value, or another --work for a new training")
     # stage by stage over the gaits: the data of every gait, then every network, then
-    # every evaluation (--group-gaits trains the gaits' networks together)
-    for stage in STAGES:
-        if stage not in args.stages:
-            continue
-        todo = [g for g in run.gaits if run.done(g, stage) is None]
-        for g in run.gaits:
-            if g not in todo:
-                log(f"{g}: {stage} already done ({run.marker(g, stage)})")
-        shared = tuple(todo) if stage == "train" and run.group_gaits and len(todo) > 1 else ()
-        shared_compile = 0.0
-        if shared:
-            c0 = clock.seconds
-            train_gaits_together(run, list(shared))
-            shared_compile = clock.seconds - c0
-        for g in todo:
-            log(f"{g}: {stage} ...")
-            c0 = clock.seconds
-            info = (stage_train(run, g, shared) if shared else STAGE_FNS[stage](run, g))
-            info["device"] = dev
-            # a shared stage's compiles, like its seconds, in every gait's marker
-            info["compile_s"] = round(clock.seconds - c0 + shared_compile, 1)
-            run.finish(g, stage, info)
-            log(f"{g}: {stage} done in {info['seconds']:.0f} s")
-            write_results(run)
-    write_results(run)
+    # every evaluation (--group-gaits trains the gaits' networks together); or with
+    # --gait-procs, the gaits' stages side by side in processes
+    if run.gait_procs > 1 and len(run.gaits) > 1:
+        side_by_side(run, args, argv, clock, dev)
+    else:
+        for stage in STAGES:
+            if stage in args.stages:
+                run_stage(run, stage, clock, dev)
+    if run.write:
+        write_results(run)
     if "figures" in args.stages:
         from experiments import figures
 

@@ -1,7 +1,9 @@
 """experiments.reproduce's stage selection, its --input-noise, and the report's DAgger section
 (no runs)."""
 
+import functools
 import json
+import os
 
 import pytest
 
@@ -279,8 +281,8 @@ def test_group_policies_is_an_in_process_option():
 
 
 def test_group_gaits_trains_every_gait_together_and_counts_the_time_once(tmp_path):
-    """--group-gaits: the train stage of two gaits as three vmapped groups (policies,
-    estimators, end-to-end networks), each network in its gait's run directory, each
+    """--group-gaits: the train stage of two gaits as one jitted step of all ten networks
+    (learning.train_group.train_all), each network in its gait's run directory, each
     gait's marker naming the gaits it shared the time with; the report's whole-pipeline
     total counts that time once. Unequal epochs are refused before any work."""
     from test_train import synthetic
@@ -330,3 +332,80 @@ def test_compile_clock_counts_a_new_program_and_not_a_cached_call():
     c1 = clock.seconds
     f(y).block_until_ready()  # the same program: no compile
     assert c1 > c0 and clock.seconds == c1
+
+
+def test_run_jobs_runs_the_gpu_jobs_a_few_at_a_time_and_names_the_failed(tmp_path):
+    """reproduce.run_jobs: at most `procs` accelerator jobs at once (a CPU one beside
+    them), each logged to its file; a failing one is named, the others finish."""
+    import sys
+
+    def job(label, code, gpu=True):
+        return reproduce.Job(label, ["trot"], ["evaluate"], [sys.executable, "-c", code],
+                             dict(os.environ), tmp_path / "logs" / f"{label}.log", gpu=gpu)
+
+    stamp = ("import time, pathlib; p = pathlib.Path(r'{d}'); "
+             "(p / '{n}.start').write_text(str(time.time())); time.sleep(0.6); "
+             "(p / '{n}.end').write_text(str(time.time())); print('{n} done')")
+    jobs = [job(n, stamp.format(d=tmp_path, n=n), gpu=n != "cpu") for n in ("a", "b", "cpu")]
+    jobs.append(job("bad", "import sys; print('broken'); sys.exit(3)"))
+    failed = reproduce.run_jobs(jobs, procs=1, poll_s=0.1)
+    assert failed == ["bad"]
+    t = {f.name: float(f.read_text()) for f in tmp_path.glob("*.*") if f.suffix in (".start",
+                                                                                    ".end")}
+    assert t["b.start"] >= t["a.end"]  # one accelerator job at a time
+    assert t["cpu.start"] < t["a.end"]  # the CPU one beside it
+    assert (tmp_path / "logs" / "a.log").read_text().strip() == "a done"
+    assert "broken" in (tmp_path / "logs" / "bad.log").read_text()
+
+
+def test_gait_procs_runs_stages_side_by_side_and_counts_each_phase_once(tmp_path, monkeypatch):
+    """--gait-procs: the children are this script on one gait's stages (their arguments
+    parse, they write no results), the timing stage a CPU-only child of every gait; the
+    markers name their phase, phases.json holds each phase's wall clock, and the report's
+    whole-pipeline total is the phases' sum, not the stages'."""
+    import sys
+
+    work, res = tmp_path / "w", tmp_path / "r"
+    argv = ["--quick", "--gaits", "trot", "bound", "--gait-procs", "2", "--work", str(work),
+            "--results", str(res), "--stages", "collect", "evaluate", "timing"]
+    real = reproduce._child
+    made = []
+
+    def fake(run, base, phase, gaits, stages, dev, cpu=False):
+        j = real(run, base, phase, gaits, stages, dev, cpu)
+        a = reproduce.parse(j.cmd[3:])  # the real child's arguments
+        assert a.gaits == list(gaits) and a.stages == list(stages) and a.gait_procs == 1
+        assert a.no_results and not reproduce.Run(a).write and a.work == work
+        assert (j.env.get("JAX_PLATFORMS") == "cpu") == cpu == (stages == ["timing"])
+        made.append((tuple(gaits), tuple(stages)))
+        code = ("import json, os, pathlib, time; time.sleep(0.5)\n"
+                f"for g in {list(gaits)!r}:\n"
+                f"    for st in {list(stages)!r}:\n"
+                f"        p = pathlib.Path(r'{work}') / g / (st + '.json')\n"
+                "        p.parent.mkdir(parents=True, exist_ok=True)\n"
+                "        p.write_text(json.dumps(dict(seconds=5.0, rows=[],"
+                " device=os.environ['SENSORLOCO_PIPELINE_DEVICE'],"
+                " phase=os.environ['SENSORLOCO_PHASE'])))\n")
+        j.cmd = [sys.executable, "-c", code]
+        return j
+
+    monkeypatch.setattr(reproduce, "_child", fake)
+    monkeypatch.setattr(reproduce, "run_jobs", functools.partial(reproduce.run_jobs, poll_s=0.1))
+    reproduce.main(argv)
+    assert sorted(made) == [(("bound",), ("collect",)), (("bound",), ("evaluate",)),
+                            (("trot",), ("collect",)), (("trot",), ("evaluate",)),
+                            (("trot", "bound"), ("timing",))]
+    phases = json.loads((work / "phases.json").read_text())
+    assert [(p["phase"], p["gaits"], p["stages"], p["complete"]) for p in phases] == [
+        ("collect", ["trot", "bound"], ["collect"], True),
+        ("evaluate+timing", ["trot", "bound"], ["evaluate", "timing"], True)]
+    assert all(0.5 < p["seconds"] < 60 for p in phases)
+    rows = json.loads((res / "pipeline_stages.json").read_text())["rows"]
+    assert len(rows) == 6 and {r["phase"] for r in rows} == {"collect", "evaluate+timing"}
+    got = json.loads((res / "pipeline_phases.json").read_text())["rows"]
+    total, _ = report.pipeline_seconds(rows, got)
+    assert total == pytest.approx(sum(p["seconds"] for p in phases))  # not 6 x 5 s
+    # done stages are not run again
+    made.clear()
+    reproduce.main(argv)
+    assert made == []

@@ -131,3 +131,55 @@ def test_group_refuses_what_it_cannot_share(data, configs):
         train_group(configs, [data, data])
     with pytest.raises(ValueError, match="share a run directory"):
         train_group(configs[:2], data, ["same", "same"])
+
+
+def test_train_all_trains_every_kind_in_one_step_as_one_at_a_time(data, tmp_path):
+    """learning.train_group.train_all: policies, an estimator and an end-to-end network of
+    two datasets as one jitted step (the end-to-end network split into its estimator
+    layers, stacked with the estimator, and its policy layers, stacked with the
+    policies): each member as train_many alone, saved and loaded as its own run."""
+    from learning.train_group import train_all
+
+    other = synthetic(k=14, t=45, seed=4)  # other minibatch counts and test chunks
+    cfgs = [replace(TINY, network="estimator", epochs=1, lr=1e-3, start_oversample=2,
+                    start_window_ms=10),
+            replace(TINY, epochs=1, lr=1e-3, input_noise=0.1),
+            replace(TINY, network="end_to_end", epochs=1, lr=1e-3, lr_schedule="cosine"),
+            replace(TINY, action_space="structured", epochs=1, lr=1e-3),
+            replace(TINY, network="end_to_end", epochs=1, lr=1e-3)]
+    sets = [data, other, data, data, other]
+    dirs = [tmp_path / str(i) for i in range(len(cfgs))]
+    got = train_all(cfgs, sets, dirs, verbose=False)
+    for c, d, g, out in zip(cfgs, sets, got, dirs):
+        one = T.train_many(c, d, verbose=False)
+        assert g.config == c and g.epoch == one.epoch == 1
+        assert jax.tree.map(np.shape, g.variables) == jax.tree.map(np.shape, one.variables)
+        # zero gradients in exact arithmetic take Adam steps of up to lr from rounding:
+        # the L1 output biases (above), and at every step the end-to-end network's latent
+        # bias (its latent enters a bias-free layer before a batch norm, which removes any
+        # shift: up to lr per minibatch); that bias's shift moves the next batch norm's
+        # running mean by up to sum_j |W0[j, i]| times it
+        pol = one.variables["params"].get("policy")
+        steps = T.prepare(c, d)[0].x_train.shape[0] // c.batch_size
+        latent = c.lr * steps
+        w0 = np.abs(np.asarray(pol["dense_0"]["kernel"])).sum(-2).max() if pol else 0.0
+        for name, diff in _leaf_diffs(g.variables, one.variables).items():
+            tol = {"['params']['estimator']['out']['bias']": latent,
+                   "['batch_stats']['policy']['bn_0']['mean']": latent * w0,
+                   "['params']['out']['bias']": c.lr,
+                   "['params']['policy']['out']['bias']": c.lr}.get(name, 1e-5)
+            assert diff < tol, (c.network, name, diff)
+        np.testing.assert_allclose(g.curves["test_loss"], one.curves["test_loss"], rtol=1e-4)
+        np.testing.assert_allclose(g.curves["train_loss"], one.curves["train_loss"], rtol=1e-4)
+        np.testing.assert_allclose(g.curves["init_test_loss"], one.curves["init_test_loss"],
+                                   rtol=1e-6)
+        loaded = T.load(out)
+        assert loaded.epoch == 1 and max(_leaf_diffs(loaded.variables, g.variables).values()) == 0
+    with pytest.raises(ValueError, match="must share n_hist"):
+        train_all([cfgs[0], replace(cfgs[2], n_hist=5)], data)
+    with pytest.raises(ValueError, match="must share epochs"):
+        train_all([cfgs[1], replace(cfgs[0], epochs=2)], data)
+    with pytest.raises(ValueError, match="one phase encoding"):
+        train_all([replace(cfgs[1], phase_encoding="circle"), cfgs[2]], data)
+    with pytest.raises(ValueError, match="would be the same network"):
+        train_all([cfgs[1], cfgs[1]], data)
