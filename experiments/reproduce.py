@@ -489,9 +489,11 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
         out[name] = dict(seconds=dt, epochs=res.epoch, test_loss=res.curves["test_loss"][-1],
                          init_test_loss=res.curves["init_test_loss"], wall_this_call=wall,
                          time_complete=complete)
-    # all five side by side in processes: the stage takes the longest of them; in
-    # fewer processes or one after the other, the sum (an upper bound with 2-4)
-    total = max(times) if run.train_procs >= len(NETWORKS) else sum(times)
+    # all five side by side in processes, or trained with the other gaits' networks as
+    # one jitted step (--group-gaits, train_all: every network's epochs are the same
+    # time): the stage takes the longest of them; in fewer processes or one after the
+    # other, the sum (an upper bound with 2-4)
+    total = max(times) if run.train_procs >= len(NETWORKS) or shared_with else sum(times)
     n = int(arrays["state"].shape[0] * arrays["state"].shape[1])
     return dict(seconds=total, networks=out, samples=n, train_procs=run.train_procs,
                 group_policies=[n for n, _ in grouped], shared_with=list(shared_with),

@@ -313,6 +313,9 @@ def test_group_gaits_trains_every_gait_together_and_counts_the_time_once(tmp_pat
     rows = json.loads((res / "pipeline_stages.json").read_text())["rows"]
     tr = [r for r in rows if r["stage"] == "train"]
     assert len(tr) == 2 and tr[0]["seconds"] == tr[1]["seconds"] > 0
+    # one jitted step for all ten: the stage's time is once the networks' shared epochs
+    nets = json.loads((work / "trot" / "train.json").read_text())["networks"]
+    assert {round(n["seconds"], 1) for n in nets.values()} == {tr[0]["seconds"]}
     total, _ = report.pipeline_seconds(rows)
     assert total == pytest.approx(2.0 + 2.0 + tr[0]["seconds"], abs=0.2)
     # the shared training's compiles (the groups' epoch programs), in each gait's row
