@@ -35,12 +35,15 @@ TABLES = {  # name: (key fields, the file names a source may hold it under)
     "push_recovery": (("gait", "action_space", "input", "direction_deg"), ("push_recovery",)),
     "timing": (("gait", "what", "device"), ("timing", "compute_time")),
 }
-# h100_paper: one reproduction of all three gaits from the same networks (2026-12-22;
-# collect, train and trot's and jump's evaluate and push on an H100, the rest on the
-# 2-core CPU). Earlier: --eval gpu_paper gpu_bound_floor --push gpu_bound_floor
+# h100_pipeline: the whole pipeline of all three gaits as one command on one H100
+# (2026-12-22, `reproduce --gait-procs 3 --group-gaits`, 1,454 s). Its timing rows were
+# measured on the GPU host's CPU beside the other gaits' compiles (slower: in its own
+# REPORT.md); the timing table takes h100_paper's (an earlier reproduction: collect,
+# train and trot's and jump's evaluate and push on an H100, the rest on the 2-core CPU),
+# measured on the quiet 2-core CPU. Earlier: --eval gpu_paper gpu_bound_floor --push gpu_bound_floor
 # --timing cpu_matrix gpu_bound_floor (networks trained separately, partly lost)
-DEFAULTS = {"eval_success": ["h100_paper"],
-            "push_recovery": ["h100_paper"],
+DEFAULTS = {"eval_success": ["h100_pipeline"],
+            "push_recovery": ["h100_pipeline"],
             "timing": ["h100_paper"]}
 
 
