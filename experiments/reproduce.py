@@ -969,8 +969,30 @@ def run_stage(run: Run, stage: str, clock: CompileClock, dev: str, phase: str = 
             write_results(run)
 
 
-# --gait-procs: what a child process is told by its parent (reproduce.side_by_side)
-PHASE_ENV, DEVICE_ENV = "SENSORLOCO_PHASE", "SENSORLOCO_PIPELINE_DEVICE"
+# --gait-procs: what a child process is told by its parent (reproduce.side_by_side): its
+# phase, the pipeline's device, and the CPU cores it may use
+PHASE_ENV, DEVICE_ENV, CPUS_ENV = ("SENSORLOCO_PHASE", "SENSORLOCO_PIPELINE_DEVICE",
+                                   "SENSORLOCO_CPUS")
+# cores kept for the CPU-only timing process on a host with at least TIMING_MIN_CORES: the
+# other processes' compiles would otherwise share its cores and slow what it measures
+TIMING_CORES, TIMING_MIN_CORES = 2, 8
+
+
+def cpu_split(n_cores: int | None = None):
+    """(cores of the timing process, cores of the others) as "a,b,..." lists, or (None,
+    None) on a host of fewer than TIMING_MIN_CORES (2 cores: everyone shares them)."""
+    n = os.cpu_count() if n_cores is None else n_cores
+    if not n or n < TIMING_MIN_CORES:
+        return None, None
+    return (",".join(map(str, range(n - TIMING_CORES, n))),
+            ",".join(map(str, range(n - TIMING_CORES))))
+
+
+def pin_cpus() -> None:
+    """A --gait-procs child: run on the cores its parent gave it (CPUS_ENV), if any."""
+    cpus = os.environ.pop(CPUS_ENV, "")
+    if cpus and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})
 # the stages after the training that a gait's process runs one after another
 GAIT_STAGES = ("evaluate", "push", "dagger")
 
@@ -1000,6 +1022,9 @@ def _child(run: Run, base: list, phase: str, gaits, stages, dev: str, cpu: bool 
                **{PARENT_ENV: str(os.getpid()), PHASE_ENV: phase, DEVICE_ENV: dev})
     if cpu:  # the timing stage measures on the CPU: this process leaves the GPU alone
         env["JAX_PLATFORMS"] = "cpu"
+    mine = cpu_split()[0 if cpu else 1]
+    if mine:  # a large host: the timing process's cores are its own
+        env[CPUS_ENV] = mine
     return Job(label, list(gaits), list(stages), cmd, env, run.work / "logs" / f"{label}.log",
                gpu=not cpu)
 
@@ -1148,6 +1173,7 @@ def main(argv=None) -> None:
     from learning.cli import die_with_parent
 
     die_with_parent()  # a --gait-procs child: stops with its parent
+    pin_cpus()  # and runs on the cores it was given
     run = Run(args)
     import jax
 

@@ -380,6 +380,8 @@ def test_gait_procs_runs_stages_side_by_side_and_counts_each_phase_once(tmp_path
         assert a.gaits == list(gaits) and a.stages == list(stages) and a.gait_procs == 1
         assert a.no_results and not reproduce.Run(a).write and a.work == work
         assert (j.env.get("JAX_PLATFORMS") == "cpu") == cpu == (stages == ["timing"])
+        # a 16-core host: the timing process's two cores are its own
+        assert j.env[reproduce.CPUS_ENV] == ("14,15" if cpu else ",".join(map(str, range(14))))
         made.append((tuple(gaits), tuple(stages)))
         code = ("import json, os, pathlib, time; time.sleep(0.5)\n"
                 f"for g in {list(gaits)!r}:\n"
@@ -393,6 +395,8 @@ def test_gait_procs_runs_stages_side_by_side_and_counts_each_phase_once(tmp_path
         return j
 
     monkeypatch.setattr(reproduce, "_child", fake)
+    monkeypatch.setattr(reproduce.os, "cpu_count", lambda: 16)
+    assert reproduce.cpu_split(2) == (None, None)  # a 2-core host: no split
     monkeypatch.setattr(reproduce, "run_jobs", functools.partial(reproduce.run_jobs, poll_s=0.1))
     reproduce.main(argv)
     assert sorted(made) == [(("bound",), ("collect",)), (("bound",), ("evaluate",)),
