@@ -46,11 +46,19 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--blind", nargs="+", default=[], choices=NAMES, metavar="COMPONENT",
                    help="also the policy on the state with these held at the training mean")
+    p.add_argument("--estimator-error", action="store_true",
+                   help="with --estimator: also run the policy on the estimator again, "
+                        "recording the estimate at every 1 ms step, and score its error "
+                        "(estimate - true state, in the policy's input stds) before each "
+                        "fall against the successful episodes over the same spans "
+                        "(estimator_error.json)")
     p.add_argument("--results-dir", default=None)
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
     if a.window_s <= 0 or a.window_s >= a.seconds:
         p.error("--window-s must be positive and shorter than --seconds")
+    if a.estimator_error and not a.estimator:
+        p.error("--estimator-error needs --estimator")
     return a
 
 
@@ -92,6 +100,50 @@ def drift_rows(z, t_rel, fall, success, window_s: float) -> list[dict]:
         rows.append(dict(component=name, z_fall=round(zf, 3), z_success=round(zs, 3),
                          ratio=round(zf / zs, 2) if zs > 0 else float("nan")))
     return rows
+
+
+def error_rows(err, fall, success, window_s: float, dt: float) -> list[dict]:
+    """err (N, T, C) the estimator's error in input stds at every step, fall (N,) fall
+    times (NaN: none), success (N,): per component the mean |error| over the window_s
+    before each fall, and over the same spans of the successful episodes (the same time
+    since their start: a start transient counts alike in both)."""
+    ae = np.abs(err)
+    t = (np.arange(err.shape[1]) + 0.5) * dt
+    falls = np.flatnonzero(~success & np.isfinite(fall))
+    f_sum = np.zeros(err.shape[-1])
+    s_sum = np.zeros(err.shape[-1])
+    f_n = s_n = 0
+    for i in falls:
+        span = (t > fall[i] - window_s) & (t <= fall[i])
+        f_sum += ae[i, span].sum(0)
+        f_n += int(span.sum())
+        if success.any():
+            s_sum += ae[success][:, span].sum((0, 1))
+            s_n += int(span.sum()) * int(success.sum())
+    rows = []
+    for c, name in enumerate(NAMES):
+        zf = f_sum[c] / f_n if f_n else float("nan")
+        zs = s_sum[c] / s_n if s_n else float("nan")
+        rows.append(dict(component=name, err_fall=round(float(zf), 3),
+                         err_success=round(float(zs), 3),
+                         ratio=round(float(zf / zs), 2) if zs > 0 else float("nan")))
+    return rows
+
+
+def estimator_errors(env, ctrl, starts: dict, seconds: float, std) -> np.ndarray:
+    """The estimator controller's estimate minus the true state (its first 35
+    components, in units of std) at every 1 ms step: (N, steps, 35), numpy."""
+    import jax.numpy as jnp
+
+    from learning.evaluate import run_controller
+
+    inv = jnp.asarray(1.0 / std, jnp.float32)
+
+    def record(s, meas, carry, tau):
+        return (carry["estimate"][:35] - env.state_vector(s)[:35]) * inv
+
+    _, recs = run_controller(ctrl, starts, seconds, record=record)
+    return np.asarray(recs)
 
 
 def main(argv=None) -> None:
@@ -163,9 +215,26 @@ def main(argv=None) -> None:
                                           for i in fi])
                     ys.append(float(sel.mean()) if sel.size else np.nan)
                 curves[name][r["component"]] = (bins[:-1] + 0.05, ys)
+    err_rows = []
+    if args.estimator_error:
+        m = res["metrics"]["estimator"]
+        fall = np.asarray(m["fall_time"], float)[valid]
+        success = np.asarray(m["success"], bool)[valid]
+        err = estimator_errors(env, ctrls["estimator"], res["starts"], args.seconds, std)
+        er = error_rows(err[valid], fall, success, args.window_s, env.dt)
+        err_rows = [dict(gait=args.gait, n_fall=int((~success).sum()),
+                         n_success=int(success.sum()), **r) for r in er]
+        top = sorted(er, key=lambda r: -(r["err_fall"] if np.isfinite(r["err_fall"]) else 0))
+        print(f"[estimator error] before the falls against the successful episodes at the "
+              f"same times (input stds; {int((~success).sum())} falls)")
+        print(markdown_table(top[:10], ["component", "err_fall", "err_success", "ratio"]))
     if args.no_write:
         return
     out = Path(args.results_dir) if args.results_dir else RESULTS
+    if err_rows:
+        path = write_results("estimator_error", err_rows, out_dir=out, policy=args.policy,
+                             estimator=args.estimator)
+        print(f"wrote {path}")
     path = write_results("state_drift", rows, out_dir=out, policy=args.policy,
                          estimator=args.estimator)
     print(f"wrote {path}")

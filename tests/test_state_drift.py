@@ -49,3 +49,22 @@ def test_blind_components_read_as_the_training_mean():
     moved[[6, 8]] += 100.0  # vy, wx: state indices 6 and 8
     np.testing.assert_allclose(b(jnp.asarray(moved)), b(jnp.asarray(x)), atol=1e-5)
     assert np.abs(np.asarray(pol(jnp.asarray(moved)) - pol(jnp.asarray(x)))).max() > 1e-3
+
+
+def test_error_rows_compare_the_falls_with_the_successes_at_the_same_times():
+    """error_rows: a component whose error grows before each fall scores high there, and
+    the successful episodes are read over the same spans since their start."""
+    import numpy as np
+
+    n, t, dt = 4, 1000, 1e-3
+    err = np.full((n, t, len(D.NAMES)), 0.5)
+    err[0, 300:400, 3] = 4.0  # episode 0 falls at 0.4 s, component qy off before it
+    err[1:, 300:400, 5] = 2.0  # the successful ones: vx off at the same time
+    err[1:, 900:, :] = 9.0  # later, outside the fall's span: not counted
+    fall = np.array([0.4, np.nan, np.nan, np.nan])
+    success = np.array([False, True, True, True])
+    rows = {r["component"]: r for r in D.error_rows(err, fall, success, 0.1, dt)}
+    assert rows["qy"]["err_fall"] == 4.0 and rows["qy"]["err_success"] == 0.5
+    assert rows["qy"]["ratio"] == 8.0
+    assert rows["vx"]["err_fall"] == 0.5 and rows["vx"]["err_success"] == 2.0
+    assert rows["height"]["err_fall"] == rows["height"]["err_success"] == 0.5
