@@ -35,6 +35,25 @@ GROUPS = {  # slices of SoloEnv.state_vector
 # The groups the sensors do not measure (gyro: angular velocity; encoders: joints).
 UNMEASURED = ("height", "orientation", "lin_vel", "feet")
 RUNS = ("none", "all", *GROUPS, "unmeasured")  # every run, in table and plot order
+# the complements, on request (--runs): the estimate of everything but one group, whose
+# truth the policy gets (what a perfect sensor of that group would give)
+ALL_BUT = tuple(f"all_but_{g}" for g in GROUPS)
+
+
+def estimated_indices(name: str) -> list[int]:
+    """The state components (of 43) whose estimate the policy gets in run `name`."""
+    if name == "none":
+        return []
+    if name == "all":
+        return list(range(43))
+    if name == "unmeasured":
+        return [i for g in UNMEASURED for i in range(*GROUPS[g])]
+    if name in GROUPS:
+        return list(range(*GROUPS[name]))
+    if name in ALL_BUT:
+        a, b = GROUPS[name.removeprefix("all_but_")]
+        return [i for i in range(43) if not a <= i < b]
+    raise ValueError(f"unknown run {name!r}; one of {', '.join(RUNS + ALL_BUT)}")
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -46,9 +65,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--runs", nargs="*", default=list(RUNS),
+    p.add_argument("--runs", nargs="*", default=list(RUNS), choices=RUNS + ALL_BUT,
                    help="which of none, all, the groups and unmeasured (the groups no "
-                        "sensor measures) to run")
+                        "sensor measures) to run (default all of these), or all_but_GROUP: "
+                        "the estimate of everything but that group")
     p.add_argument("--results-dir", default=None)
     p.add_argument("--no-write", action="store_true")
     return p.parse_args(argv)
@@ -178,11 +198,7 @@ def main(argv=None) -> None:
                        seed=args.seed).resolved()
     ctrls = {}
     for name in args.runs:
-        idx = {"none": [], "all": list(range(43)),
-               "unmeasured": [i for g in UNMEASURED for i in range(*GROUPS[g])]}.get(name)
-        if idx is None:
-            idx = list(range(*GROUPS[name]))
-        ctrls[name] = with_estimated(base, idx)
+        ctrls[name] = with_estimated(base, estimated_indices(name))
 
     def record(s, meas, carry, tau):
         return env.state_vector(s), carry["estimate"]
