@@ -168,7 +168,7 @@ def replot(path, gait: str) -> None:
     dev = results_io.device_name()
     rows = [r for r in json.loads(path.read_text())["rows"]
             if r["gait"] == gait and r.get("device") == dev]
-    rows.sort(key=lambda r: RUNS.index(r["estimated"]))
+    rows.sort(key=lambda r: (RUNS + ALL_BUT).index(r["estimated"]))
     plot(rows, path.with_suffix(".png"))
 
 
@@ -182,10 +182,10 @@ def main(argv=None) -> None:
     from learning.controllers import make_controller, with_estimated
     from mjx_solo.env import SoloEnv
 
-    unknown = set(args.runs) - set(RUNS)
+    unknown = set(args.runs) - set(RUNS + ALL_BUT)
     if unknown:
         raise SystemExit(f"error: unknown --runs {sorted(unknown)}; choose from "
-                         f"{', '.join(RUNS)}")
+                         f"{', '.join(RUNS + ALL_BUT)}")
     env = SoloEnv()
     pol, pcfg = cli.load_network(args.policy, "policy")
     est, ecfg = cli.load_network(args.estimator, "estimator")
