@@ -354,6 +354,26 @@ def epoch_batches(seed, epoch_index, n: int, b: int):
     return batches, keys
 
 
+def with_input_noise(x, key, std, phase_dim: int):
+    """A minibatch of normalized inputs x (b, d) with Gaussian noise of std `std` (data
+    stds, TrainConfig.input_noise) on all but the last phase_dim entries: the phase,
+    which comes from the clock, is exact."""
+    noise = std * jax.random.normal(key, x.shape, x.dtype)
+    return x + noise.at[:, -phase_dim:].set(0.0)
+
+
+def optimizer_step(tx, state: TrainState, grads, batch_stats, scale, ok=None) -> TrainState:
+    """One optimizer update of state with grads at learning-rate factor `scale` (Adam's
+    step is linear in its rate: scaling it is Adam at lr * scale; 1: as is), the batch
+    statistics of the step's forward pass; with ok False (a padded step) nothing changes."""
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    updates = jax.tree.map(lambda u: u * scale, updates)
+    new = TrainState(optax.apply_updates(state.params, updates), batch_stats, opt_state)
+    if ok is not None:
+        new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
+    return new
+
+
 def epoch_functions(static: TrainConfig, net):
     """(test_loss, epoch, steps) of one network `net` (a flax module) under the static
     configuration, unjitted and unbatched, on explicit arrays: inputs x, targets y,
@@ -379,8 +399,7 @@ def epoch_functions(static: TrainConfig, net):
         idx, key, ok = inp if len(inp) == 3 else (*inp, None)
         x = x_train[idx]
         if static.input_noise > 0:
-            noise = noise_std * jax.random.normal(key, x.shape, x.dtype)
-            x = x + noise.at[:, -static.phase_dim:].set(0.0)  # the phase is exact
+            x = with_input_noise(x, key, noise_std, static.phase_dim)
 
         def loss_fn(params):
             pred, upd = net.apply({"params": params, "batch_stats": state.batch_stats},
@@ -388,13 +407,7 @@ def epoch_functions(static: TrainConfig, net):
             err = jnp.abs(pred - y_train[idx]) * cols
             return jnp.sum(err) / (idx.shape[0] * cols.sum()), upd["batch_stats"]
         (loss, bs), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        # Adam's step is linear in its rate: scaling it is Adam at lr * scale (1: as is)
-        updates = jax.tree.map(lambda u: u * scale, updates)
-        new = TrainState(optax.apply_updates(state.params, updates), bs, opt_state)
-        if ok is not None:  # a padded step: nothing changes
-            new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
-        return new, loss
+        return optimizer_step(tx, state, grads, bs, scale, ok), loss
 
     def steps(state, scale, noise, x_train, y_train, cols, batches, keys, valid=None):
         inp = (batches, keys) if valid is None else (batches, keys, valid)

@@ -43,7 +43,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from tqdm import tqdm
 
 from learning import networks
@@ -147,17 +146,8 @@ def _compiled(est_hidden: tuple, pol_hidden: tuple, width: int, n_e: int, n_x: i
     def gather(a, idx):  # each member's minibatch rows
         return jax.vmap(lambda x, i: x[i])(a, idx)
 
-    def noisy(x, key, std, p):
-        n = std * jax.random.normal(key, x.shape, x.dtype)
-        return x + n.at[:, x.shape[-1] - p:].set(0.0)  # the phase is exact
-
-    def update(st, grads, stats, scale, ok):
-        def one(s, g, bs, sc, k):
-            upd, opt = tx.update(g, s.opt_state, s.params)
-            upd = jax.tree.map(lambda u: u * sc, upd)  # Adam at lr * scale
-            new = T.TrainState(optax.apply_updates(s.params, upd), bs, opt)
-            return jax.tree.map(lambda a, b: jnp.where(k, a, b), new, s)  # padded: as is
-        return jax.vmap(one)(st, grads, stats, scale, ok)
+    noisy = jax.vmap(T.with_input_noise, in_axes=(0, 0, 0, None))  # member by member
+    update = jax.vmap(functools.partial(T.optimizer_step, tx))
 
     def step(data, carry, inp):
         xf, ye, yx, xp, yp, cols, noise_std_f, noise_std_p, scale = data
@@ -166,10 +156,10 @@ def _compiled(est_hidden: tuple, pol_hidden: tuple, width: int, n_e: int, n_x: i
         b = (idx_f if n_f else idx_p).shape[-1]
         x_f = gather(xf, idx_f) if n_f else None
         if n_f and noise_f:
-            x_f = jax.vmap(noisy, in_axes=(0, 0, 0, None))(x_f, key_f, noise_std_f, p_f)
+            x_f = noisy(x_f, key_f, noise_std_f, p_f)
         x_p = gather(xp, idx_p) if n_p else None
         if n_p and noise_p:
-            x_p = jax.vmap(noisy, in_axes=(0, 0, 0, None))(x_p, key_p, noise_std_p, p_p)
+            x_p = noisy(x_p, key_p, noise_std_p, p_p)
 
         def loss_fn(pf, pb):
             losses, stats = [], [None, None]
@@ -376,7 +366,7 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
     prepared = [T.prepare(c, a, r.norms if r else None, g)
                 for c, a, g, r in zip(configs, arrays, groups, runs)]
     data = [p[0] for p in prepared]
-    for role, who in (("history", E + X), ("policy", P)):
+    for who in (E + X, P):  # the history networks' inputs, the policies
         dims = {data[m].x_train.shape[-1] for m in who}
         if len(dims) > 1:
             raise ValueError(f"train_group: the members' inputs have different widths {dims}")
@@ -421,8 +411,7 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
         tuple(cfg0.estimator_hidden), tuple(cfg0.policy_hidden), width, len(E), len(X),
         len(P), c_h.phase_dim, c_p.phase_dim, any(configs[m].input_noise > 0 for m in E + X),
         any(configs[m].input_noise > 0 for m in P), float(cfg0.lr), int(cfg0.unroll))
-    step_data = (*train_arrays[:3], *train_arrays[3:], cols, noise[jnp.asarray(E + X, int)],
-                 noise[jnp.asarray(P, int)])
+    step_data = (*train_arrays, cols, noise[jnp.asarray(E + X, int)], noise[jnp.asarray(P, int)])
     labels = list(names) if names is not None else [
         c.action_space if c.network == "policy" else c.network for c in configs]
     mngrs = []
