@@ -556,33 +556,18 @@ def stage_dagger(run: Run, gait: str) -> dict:
 
 
 def _train_in_processes(run: Run, gait: str, data_dir: Path, nets: Path) -> None:
-    """Train the networks side by side, `run.train_procs` processes at a time, each
-    `python -m learning.cli train` into the run directory stage_train reads (so a later
-    sequential call finds them finished, or resumes them). On one GPU the processes
+    """Train the networks side by side, `run.train_procs` processes at a time (run_jobs),
+    each `python -m learning.cli train` into the run directory stage_train reads (so a
+    later sequential call finds them finished, or resumes them). On one GPU the processes
     share it: each minibatch step of batch 64 leaves the GPU mostly idle, so several
     trainings fill it. Logs: NETS/NAME.log."""
-    import signal
-    import subprocess
-
     nets.mkdir(parents=True, exist_ok=True)
-    from learning.cli import PARENT_ENV
-
-    # the children stop when this process dies (learning.cli.die_with_parent)
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1",
-               **{PARENT_ENV: str(os.getpid())})
-    todo, running, failed = list(NETWORKS), {}, []
-    try:
-        _supervise(run, gait, data_dir, nets, env, todo, running, failed)
-    finally:  # interrupted (time limit, SIGTERM): stop the trainings too; they resume
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second signal must not cut this
-        for p, f in running.values():
-            p.terminate()
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-            f.close()
+    jobs = [Job(f"{gait}: train {name}", [gait], ["train"],
+                [sys.executable, "-m", "learning.cli",
+                 *train_args(run, gait, network, space, data_dir, nets / name)],
+                _child_env(), nets / f"{name}.log", progress="epoch")
+            for name, network, space in NETWORKS]
+    failed = run_jobs(jobs, run.train_procs, poll_s=10.0)
     if failed:
         raise RuntimeError(f"{gait}: training failed for {failed}; see their logs in {nets}")
 
@@ -604,38 +589,6 @@ def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
             "--lr-schedule", run.lr_schedule(gait), *(["--precise-bn"] if run.precise_bn else []),
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]
-
-
-def _supervise(run, gait, data_dir, nets, env, todo, running, failed) -> None:
-    import subprocess
-
-    last_report = time.monotonic()
-    while todo or running:
-        while todo and len(running) < run.train_procs:
-            name, network, space = todo.pop(0)
-            cmd = [sys.executable, "-m", "learning.cli", *train_args(run, gait, network, space,
-                                                                      data_dir, nets / name)]
-            f = open(nets / f"{name}.log", "a")
-            running[name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                              env=env), f)
-            log(f"{gait}: train {name} in a process of its own (log {nets / name}.log)")
-        time.sleep(10)
-        for name in list(running):
-            p, f = running[name]
-            if p.poll() is None:
-                continue
-            f.close()
-            del running[name]
-            tail = _log_lines(nets / f"{name}.log")[-1:]
-            log(f"{gait}: {name} finished (exit {p.returncode}) {' '.join(tail)[:160]}")
-            if p.returncode:
-                failed.append(name)
-        if running and time.monotonic() - last_report >= 60:
-            last_report = time.monotonic()
-            for name in running:
-                last = [ln for ln in _log_lines(nets / f"{name}.log")
-                        if ln.startswith("epoch")][-1:]
-                log(f"{gait}: {name}: {' '.join(last) or 'compiling'}")
 
 
 def _controllers(run: Run, env, gait: str) -> dict:
@@ -931,8 +884,8 @@ def write_results(run: Run) -> None:
                                                  **({"shared_with": info["shared_with"]}
                                                     if info.get("shared_with") else {})))
     try:  # --gait-procs: the phases' wall clocks
-        tables["pipeline_phases"] = [dict(r, device=r.get("device", dev)) for r in json.loads(
-            (run.work / "phases.json").read_text()) if set(r["gaits"]) & set(run.gaits)]
+        tables["pipeline_phases"] = [r for r in json.loads((run.work / "phases.json").read_text())
+                                     if set(r["gaits"]) & set(run.gaits)]
     except (FileNotFoundError, json.JSONDecodeError):
         pass
     for name, rows in tables.items():
@@ -1007,19 +960,27 @@ class Job:
     cmd: list
     env: dict
     log: Path
-    gpu: bool = True  # counts towards --gait-procs (a CPU-only one does not)
+    gpu: bool = True  # counts towards run_jobs' procs (a CPU-only one does not)
+    progress: str = ""  # the progress lines show the log's last line starting with this
     proc: object = None
     file: object = None
 
 
-def _child(run: Run, base: list, phase: str, gaits, stages, dev: str, cpu: bool = False) -> Job:
+def _child_env(**extra) -> dict:
+    """The environment of a child process: unbuffered output, the GPU's memory shared
+    with the others, and this process's pid, so that it stops when this one dies
+    (learning.cli.die_with_parent)."""
     from learning.cli import PARENT_ENV
 
+    return dict(os.environ, PYTHONUNBUFFERED="1", XLA_PYTHON_CLIENT_PREALLOCATE="false",
+                **{PARENT_ENV: str(os.getpid())}, **extra)
+
+
+def _child(run: Run, base: list, phase: str, gaits, stages, dev: str, cpu: bool = False) -> Job:
     label = f"{'+'.join(gaits)}_{'+'.join(stages)}"
     cmd = [sys.executable, "-m", "experiments.reproduce", *base, "--gaits", *gaits,
            "--stages", *stages, "--gait-procs", "1", "--no-results"]
-    env = dict(os.environ, PYTHONUNBUFFERED="1", XLA_PYTHON_CLIENT_PREALLOCATE="false",
-               **{PARENT_ENV: str(os.getpid()), PHASE_ENV: phase, DEVICE_ENV: dev})
+    env = _child_env(**{PHASE_ENV: phase, DEVICE_ENV: dev})
     if cpu:  # the timing stage measures on the CPU: this process leaves the GPU alone
         env["JAX_PLATFORMS"] = "cpu"
     mine = cpu_split()[0 if cpu else 1]
@@ -1029,8 +990,8 @@ def _child(run: Run, base: list, phase: str, gaits, stages, dev: str, cpu: bool 
                gpu=not cpu)
 
 
-def _last_line(path: Path) -> str:
-    lines = [ln for ln in _log_lines(path) if ln.strip()]
+def _last_line(path: Path, prefix: str = "") -> str:
+    lines = [ln for ln in _log_lines(path) if ln.strip() and ln.startswith(prefix)]
     return lines[-1][:200] if lines else ""
 
 
@@ -1068,7 +1029,7 @@ def run_jobs(jobs: list, procs: int, poll_s: float = 5.0, report_s: float = 60.0
             if running and time.monotonic() - last >= report_s:
                 last = time.monotonic()
                 for j in running:
-                    log(f"{j.label}: {_last_line(j.log) or 'starting'}")
+                    log(f"{j.label}: {_last_line(j.log, j.progress) or 'starting'}")
     finally:  # interrupted: the children stop too (learning.cli.die_with_parent as well)
         if running:
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -1085,7 +1046,7 @@ def run_jobs(jobs: list, procs: int, poll_s: float = 5.0, report_s: float = 60.0
 
 
 def record_phase(run: Run, phase: str, gaits, stages, seconds: float, procs: int,
-                 complete: bool) -> None:
+                 complete: bool, dev: str) -> None:
     """Append a phase's wall clock to WORK/phases.json (atomically; every run's phases,
     an interrupted one's too, as the time it took)."""
     path = run.work / "phases.json"
@@ -1093,16 +1054,35 @@ def record_phase(run: Run, phase: str, gaits, stages, seconds: float, procs: int
         rows = json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         rows = []
-    from experiments.results_io import device_name
-
     rows.append(dict(phase=phase, gaits=list(gaits), stages=list(stages),
-                     seconds=round(seconds, 1), procs=procs, complete=complete,
-                     device=device_name(),
+                     seconds=round(seconds, 1), procs=procs, complete=complete, device=dev,
                      ended=time.strftime("%Y-%m-%dT%H:%M:%S")))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(rows, indent=1))
     os.replace(tmp, path)
+
+
+def _phase(run: Run, name: str, jobs: list, dev: str) -> None:
+    """The child processes of one phase of side_by_side, timed as one wall clock; the
+    results written after it, done or interrupted; a failed child named."""
+    if not jobs:
+        log(f"{name}: every gait already done")
+        return
+    log(f"{name}: {len(jobs)} processes, {run.gait_procs} at a time on the accelerator")
+    t0, failed = time.perf_counter(), None
+    try:
+        failed = run_jobs(jobs, run.gait_procs)
+    finally:
+        record_phase(run, name, [g for g in run.gaits if any(g in j.gaits for j in jobs)],
+                     [st for st in STAGES if any(st in j.stages for j in jobs)],
+                     time.perf_counter() - t0, run.gait_procs, failed == [], dev)
+        if run.write:
+            write_results(run)
+    if failed:
+        raise SystemExit(f"{name}: {', '.join(failed)} failed; see "
+                         f"{', '.join(str(run.work / 'logs' / f'{f}.log') for f in failed)}"
+                         f" (a rerun resumes)")
 
 
 def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
@@ -1113,52 +1093,31 @@ def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
     child is this script on its gaits and stages, writing the same stage markers (the
     phase named in them), its log in WORK/logs; the results are written here."""
     base = list(sys.argv[1:] if argv is None else argv)
-    phases = []
     if "collect" in args.stages:
-        phases.append(("collect", [(g, ("collect",)) for g in run.gaits
-                                   if run.done(g, "collect") is None], ()))
+        _phase(run, "collect", [_child(run, base, "collect", [g], ["collect"], dev)
+                                for g in run.gaits if run.done(g, "collect") is None], dev)
     if "train" in args.stages:
-        phases.append(("train", None, ()))
+        gaits = [g for g in run.gaits if run.done(g, "train") is None]
+        t0, ok = time.perf_counter(), False
+        try:
+            run_stage(run, "train", clock, dev, phase="train" if gaits else "")
+            ok = True
+        finally:
+            if gaits:
+                record_phase(run, "train", gaits, ["train"], time.perf_counter() - t0, 1, ok,
+                             dev)
     later = [st for st in GAIT_STAGES if st in args.stages]
     timing = [g for g in run.gaits if "timing" in args.stages and run.done(g, "timing") is None]
     if later or timing:
-        per_gait = [(g, tuple(st for st in later if run.done(g, st) is None)) for g in run.gaits]
-        phases.append(("+".join(later + ["timing"] * bool(timing)),
-                       [(g, st) for g, st in per_gait if st], tuple(timing)))
-    for name, per_gait, timing in phases:
-        t0, ok = time.perf_counter(), False
-        if per_gait is None:  # the training, in this process
-            gaits = [g for g in run.gaits if run.done(g, "train") is None]
-            if not gaits:
-                run_stage(run, "train", clock, dev)  # says "already done"
-                continue
-            try:
-                run_stage(run, "train", clock, dev, phase="train")
-                ok = True
-            finally:
-                record_phase(run, "train", gaits, ["train"], time.perf_counter() - t0, 1, ok)
-            continue
-        jobs = [_child(run, base, name, [g], st, dev) for g, st in per_gait]
+        name = "+".join(later + ["timing"] * bool(timing))
+        jobs = []
+        for g in run.gaits:
+            todo = [st for st in later if run.done(g, st) is None]
+            if todo:
+                jobs.append(_child(run, base, name, [g], todo, dev))
         if timing:
-            jobs.append(_child(run, base, name, list(timing), ["timing"], dev, cpu=True))
-        if not jobs:
-            log(f"{name}: every gait already done")
-            continue
-        log(f"{name}: {len(jobs)} processes, {run.gait_procs} at a time on the accelerator")
-        failed = []
-        try:
-            failed = run_jobs(jobs, run.gait_procs)
-            ok = not failed
-        finally:
-            record_phase(run, name, [g for g in run.gaits if any(g in j.gaits for j in jobs)],
-                         [st for st in STAGES if any(st in j.stages for j in jobs)],
-                         time.perf_counter() - t0, run.gait_procs, ok)
-            if run.write:
-                write_results(run)
-        if failed:
-            raise SystemExit(f"{name}: {', '.join(failed)} failed; see "
-                             f"{', '.join(str(run.work / 'logs' / f'{f}.log') for f in failed)}"
-                             f" (a rerun resumes)")
+            jobs.append(_child(run, base, name, timing, ["timing"], dev, cpu=True))
+        _phase(run, name, jobs, dev)
 
 
 def main(argv=None) -> None:
