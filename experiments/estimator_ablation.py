@@ -182,10 +182,6 @@ def main(argv=None) -> None:
     from learning.controllers import make_controller, with_estimated
     from mjx_solo.env import SoloEnv
 
-    unknown = set(args.runs) - set(RUNS + ALL_BUT)
-    if unknown:
-        raise SystemExit(f"error: unknown --runs {sorted(unknown)}; choose from "
-                         f"{', '.join(RUNS + ALL_BUT)}")
     env = SoloEnv()
     pol, pcfg = cli.load_network(args.policy, "policy")
     est, ecfg = cli.load_network(args.estimator, "estimator")

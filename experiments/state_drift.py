@@ -110,6 +110,7 @@ def error_rows(err, fall, success, window_s: float, dt: float) -> list[dict]:
     ae = np.abs(err)
     t = (np.arange(err.shape[1]) + 0.5) * dt
     falls = np.flatnonzero(~success & np.isfinite(fall))
+    ok = ae[success]  # (n_success, T, C), once
     f_sum = np.zeros(err.shape[-1])
     s_sum = np.zeros(err.shape[-1])
     f_n = s_n = 0
@@ -117,9 +118,8 @@ def error_rows(err, fall, success, window_s: float, dt: float) -> list[dict]:
         span = (t > fall[i] - window_s) & (t <= fall[i])
         f_sum += ae[i, span].sum(0)
         f_n += int(span.sum())
-        if success.any():
-            s_sum += ae[success][:, span].sum((0, 1))
-            s_n += int(span.sum()) * int(success.sum())
+        s_sum += ok[:, span].sum((0, 1))
+        s_n += int(span.sum()) * len(ok)
     rows = []
     for c, name in enumerate(NAMES):
         zf = f_sum[c] / f_n if f_n else float("nan")
