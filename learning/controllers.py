@@ -1,7 +1,7 @@
 """Closed-loop controllers for the learned policies, and their 1 kHz MJX rollout.
 
 Notation (one robot; the rollout vmaps over B episodes and shards them over devices):
-    ns = 43 state (SoloEnv.state_vector), nm = 30 measurement [acc, gyro, q_j, v_j],
+    ns = 43 state (SoloEnv.state_vector), nm = 33 measurement [acc, gyro, q_j, v_j, up],
     H = n_hist measurement blocks of Q = hist_pool 1 ms steps each (their mean),
     na the action width (actions.action_dim),
     phase () = mod(t, T) / T with T the gait's period and t the episode clock.

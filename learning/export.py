@@ -9,7 +9,7 @@ into the last. So the exported file needs nothing but numpy (or a few lines of C
     exp = export.from_controller(ctrl)          # learning.controllers.Controller
     export.save(exp, "trot_pd.npz")             # atomic; one .npz with a JSON header
     pol = export.load("trot_pd.npz")            # NumpyController
-    tau = pol.step(meas, phase)                 # (30,) measurement, () phase -> (12,)
+    tau = pol.step(meas, phase)                 # (33,) measurement, () phase -> (12,)
 
 `NumpyController.step` keeps the measurement history itself (the same rule as the
 closed-loop evaluator: first step repeated, then a sliding window) and applies the
@@ -30,7 +30,7 @@ import numpy as np
 
 from learning.networks import MEAS_DIM, MEASURED_MEAS, MEASURED_STATE, phase_dim
 
-FORMAT = "sensorloco-controller-v1"
+FORMAT = "sensorloco-controller-v2"  # v2: 33-channel measurements
 BN_EPS = 1e-5  # flax.linen.BatchNorm's default epsilon
 
 
@@ -225,7 +225,7 @@ class NumpyController:
         return out
 
     def step(self, meas, phase) -> np.ndarray:
-        """(30,) measurement [acc, gyro, q_joints, v_joints], () gait phase in [0, 1)
+        """(33,) measurement [acc, gyro, q_joints, v_joints, up], () gait phase in [0, 1)
         -> (12,) joint torque (a view of an internal buffer: copy it to keep it)."""
         meas = np.asarray(meas, np.float32)
         if meas.shape != (MEAS_DIM,) or not math.isfinite(meas.sum()):

@@ -38,7 +38,7 @@ from learning.networks import MEAS_DIM, phase_dim
 
 SRC = Path(__file__).resolve().parent / "c"
 NAME = "sensorloco_controller"
-VERSION = 2  # SLC_VERSION of the header
+VERSION = 3  # SLC_VERSION of the header (3: 33-channel measurements)
 KINDS, SPACES = ("estimator", "end_to_end"), ("torque", "pd", "structured")
 DEFAULT_FLAGS = ("-O3", "-march=native", "-std=c99")
 
@@ -168,7 +168,7 @@ class CController:
         self._lib.slc_set_resum_every(self._ptr, int(n))
 
     def step(self, meas, phase) -> np.ndarray:
-        """(30,) measurement, () phase -> (12,) torque (an internal buffer: copy to keep)."""
+        """(33,) measurement, () phase -> (12,) torque (an internal buffer: copy to keep)."""
         meas = np.ascontiguousarray(meas, np.float32)
         if meas.shape != (MEAS_DIM,):
             raise ValueError(f"meas must be a finite ({MEAS_DIM},) array, got {meas.shape}")

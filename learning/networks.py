@@ -2,7 +2,7 @@
 
 Notation:
     ns = 43      state (schema "state", section 3.3); the phase () is a separate input
-    nm = 30      measurement per 1 ms step [acc, gyro, q_joints, v_joints]
+    nm = 33      measurement per 1 ms step [acc, gyro, q_joints, v_joints, up]
     H  = n_hist  measurement blocks stacked (default 10, i.e. the last 10 ms)
     Q  = pool    1 ms steps averaged into each block (default 1): the history spans H Q ms
     na           action width (actions.action_dim: 12 torque / pd, 36 structured)
@@ -28,9 +28,10 @@ from flax import struct
 
 from learning import actions
 from learning.normalize import Normalizer
+from mjx_solo.sensors import N_MEAS
 
 NETWORKS: tuple[str, ...] = ("policy", "estimator", "end_to_end")
-STATE_DIM, MEAS_DIM = 43, 30
+STATE_DIM, MEAS_DIM = 43, N_MEAS
 # The part of the state that the sensors measure directly: the base angular velocity
 # (gyro) and the joint positions and velocities (encoders), state[8:35] = meas[3:30].
 MEASURED_STATE, MEASURED_MEAS = slice(8, 35), slice(3, 30)
@@ -61,7 +62,7 @@ def phase_features(x, encoding: str):
 
 def with_measured(estimate, meas):
     """The estimate (..., 43) with its measured components replaced by the (noisy)
-    measurement (..., 30): an estimator need not guess what a sensor reads."""
+    measurement (..., 33): an estimator need not guess what a sensor reads."""
     return estimate.at[..., MEASURED_STATE].set(meas[..., MEASURED_MEAS])
 
 

@@ -8,7 +8,8 @@ of the paper are views of the same arrays (see `views`).
 Per step, at time t (before the torque of step t is applied):
     state      (43,)  section 3.3 state (mjx_solo.env.SoloEnv.state_vector)
     phase      ()     gait phase fmod(t, T) / T in [0, 1)
-    meas       (30,)  noisy proprioceptive measurement [acc, gyro, q_joints, v_joints]
+    meas       (33,)  noisy proprioceptive measurement [acc, gyro, q_joints, v_joints, up]
+                      (mjx_solo.sensors: up is the IMU attitude filter's output)
     q, v       (19,), (18,)  ground-truth generalized position and velocity
     tau        (12,)  torque action, eq. 3, as applied (clipped to the limit)
     tau_ff     (12,)  structured action: feedforward torque ...
@@ -27,7 +28,7 @@ import numpy as np
 STEP_FIELDS: dict[str, tuple[int, ...]] = {
     "state": (43,),
     "phase": (),
-    "meas": (30,),
+    "meas": (33,),
     "q": (19,),
     "v": (18,),
     "tau": (12,),

@@ -4,7 +4,7 @@ Actions (12,) in [-1, 1]:
   * action_mode="pd": joint targets q0 + action_scale * a, tracked by a PD at kp/kd
     (the usual RL action space; brax PPO works with it);
   * action_mode="torque": a * torque_limit.
-Observation: the noisy measurement (30,) (obs_mode="measurement") or the state
+Observation: the noisy measurement (33,) (obs_mode="measurement") or the state
 vector (43,) (obs_mode="state"), followed by the velocity command (3,).
 Reward: forward/lateral velocity and yaw-rate tracking, an upright term, minus a
 torque penalty; done when SoloEnv.failure is true. Each control step runs
@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
+from mjx_solo import sensors as S
 from mjx_solo.env import EnvConfig, SoloEnv, pd_torque
 
 
@@ -49,7 +50,7 @@ class SoloBraxEnv(Env):
 
     @property
     def observation_size(self) -> int:
-        return (30 if self.cfg.obs_mode == "measurement" else 43) + 3
+        return (S.N_MEAS if self.cfg.obs_mode == "measurement" else 43) + 3
 
     @property
     def action_size(self) -> int:

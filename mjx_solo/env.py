@@ -3,7 +3,7 @@
     env = SoloEnv()                       # static: models, ids, configs
     s = env.reset(rng)                    # EnvState pytree (one robot)
     s = env.step(s, tau)                  # tau (12,) joint torques, one 1 kHz step
-    env.measure(s) -> (30,), env.state_vector(s) -> (43,), env.failure(s) -> bool
+    env.measure(s) -> (33,), env.state_vector(s) -> (43,), env.failure(s) -> bool
 
 Every method is pure in its array arguments, so jax.vmap / jax.jit / lax.scan apply
 directly; the SoloEnv object itself is static configuration (a closure constant).
@@ -195,15 +195,16 @@ class SoloEnv:
 
     # ----------------------------------------------------------- observations
     def clean_measurement(self, state: EnvState) -> jax.Array:
-        """(30,) noise-free [acc, gyro, q_joints, v_joints] (see sensors.py)."""
+        """(30,) noise-free raw channels [acc, gyro, q_joints, v_joints] (sensors.py)."""
         d = state.data
         acc = d.sensordata[self.ids.acc_adr:self.ids.acc_adr + 3]
         return jnp.concatenate([acc, d.qvel[3:6], d.qpos[7:], d.qvel[6:]])
 
     def measure(self, state: EnvState) -> tuple[jax.Array, EnvState]:
-        """Noisy (30,) measurement and the state with its noise key advanced."""
-        noisy, sensors = S.corrupt(self.config.noise, state.sensors,
-                                   self.clean_measurement(state))
+        """Noisy (33,) measurement (sensors.py: the raw channels and the attitude filter's
+        up vector) and the state with its noise key and filter advanced."""
+        noisy, sensors = S.measure(self.config.noise, state.sensors,
+                                   self.clean_measurement(state), state.t)
         return noisy, state.replace(sensors=sensors)
 
     def foot_positions(self, state: EnvState) -> jax.Array:

@@ -16,7 +16,7 @@ def test_brax_wrappers_drive_the_env():
     env = training.wrap(SoloBraxEnv(BraxConfig(substeps=5)), episode_length=4, action_repeat=1)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     state = jax.jit(env.reset)(keys)
-    assert state.obs.shape == (2, 33)
+    assert state.obs.shape == (2, 36)  # 33 measurement channels + the command
     step = jax.jit(env.step)
     for _ in range(5):  # past episode_length: the auto-reset wrapper resets
         state = step(state, jnp.zeros((2, 12)))

@@ -100,7 +100,7 @@ def test_mixed_batch_equals_one_rollout_per_controller(shared):
 
 def test_closed_loop_history_equals_measurement_history(shared):
     log, rec = shared["out"]
-    assert rec["meas"].shape == (8, N_STEPS, 30) and log.q.shape == (8, N_STEPS // 10, 19)
+    assert rec["meas"].shape == (8, N_STEPS, 33) and log.q.shape == (8, N_STEPS // 10, 19)
     np.testing.assert_array_equal(rec["hist"], networks.measurement_history(rec["meas"], H))
     assert np.isfinite(log.q).all()
     np.testing.assert_allclose(log.t[:, -1] - shared["starts"]["t0"], 0.3, atol=1e-5)
@@ -260,7 +260,7 @@ def test_zero_torque_fails_and_expert_succeeds(shared, env):
     assert res["logs"]["expert"].q.shape == res["logs"]["zero"].q.shape == (8, 30, 19)
     # the zero-torque kind itself
     z = C.make_controller(env, "trot", "zero")
-    tau, _ = z.act_core(z.init(None, 0.0), jnp.ones(43), jnp.ones(30), 0.1, jnp.ones(12),
+    tau, _ = z.act_core(z.init(None, 0.0), jnp.ones(43), jnp.ones(33), 0.1, jnp.ones(12),
                         jnp.ones(12))
     assert np.all(np.asarray(tau) == 0)
 
@@ -298,14 +298,14 @@ def test_pd_and_structured_policies_give_the_known_torque(env):
     pol = predictor("policy", out_mean=target, zero_out=True)
     c = C.make_controller(env, "trot", "state", "pd", policy=pol)
     carry = c.init(None, 0.0)
-    got, _ = jax.jit(C.Controller.act_core)(c, carry, jnp.zeros(43), jnp.zeros(30), 0.2, q, v)
+    got, _ = jax.jit(C.Controller.act_core)(c, carry, jnp.zeros(43), jnp.zeros(33), 0.2, q, v)
     np.testing.assert_allclose(got, tau, atol=1e-4)
     g = get_gait("trot")
     tff, qd, vd = (rng.normal(0, s, 12).astype(np.float32) for s in (0.5, 0.3, 1.0))
     c = C.make_controller(env, "trot", "state", "structured",
                           policy=predictor("policy", "structured",
                                            out_mean=np.concatenate([tff, qd, vd]), zero_out=True))
-    got, _ = c.act_core(c.init(None, 0.0), jnp.zeros(43), jnp.zeros(30), 0.2, q, v)
+    got, _ = c.act_core(c.init(None, 0.0), jnp.zeros(43), jnp.zeros(33), 0.2, q, v)
     want = np.clip(tff + g.kp * (qd - q) + g.kd * (vd - v), -env.torque_limit, env.torque_limit)
     np.testing.assert_allclose(got, want, atol=1e-4)
 
@@ -313,7 +313,7 @@ def test_pd_and_structured_policies_give_the_known_torque(env):
 def test_with_estimated_and_measured_components(env):
     rng = np.random.default_rng(1)
     state = jnp.asarray(rng.normal(0, 0.5, 43), jnp.float32)
-    meas = jnp.asarray(rng.normal(0, 0.5, 30), jnp.float32)
+    meas = jnp.asarray(rng.normal(0, 0.5, 33), jnp.float32)
     pol = predictor("policy")
     est_c = C.make_controller(env, "trot", "estimator", "pd", policy=pol,
                               estimator=predictor("estimator", seed=1))
@@ -373,7 +373,7 @@ def test_bad_inputs_raise(env, tmp_path):
         C.make_controller(env, "trot", "mpc", policy=pol)
     with pytest.raises(ValueError, match="maps 44 -> 12, but a structured"):
         C.make_controller(env, "trot", "state", "structured", policy=pol)
-    with pytest.raises(ValueError, match="policy network maps 91 -> 43"):
+    with pytest.raises(ValueError, match="policy network maps 100 -> 43"):
         C.make_controller(env, "trot", "state", policy=est)
     with pytest.raises(ValueError, match="is it a state policy"):
         C.make_controller(env, "trot", "end_to_end", end_to_end=pol)

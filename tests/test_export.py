@@ -67,7 +67,7 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, en
     rng = np.random.default_rng(3)
     seen = []
     for i in range(H * pool + 4):  # the first step fills the history, later ones slide it
-        meas = rng.normal(0, 1, 30).astype(np.float32)
+        meas = rng.normal(0, 1, 33).astype(np.float32)
         seen.append(meas)
         phase = np.float32(0.1 * i)
         want, carry = step(carry, jnp.asarray(meas), phase)
@@ -82,7 +82,7 @@ def test_numpy_export_equals_the_controller(env, kind, space, measured, pool, en
     np.testing.assert_allclose(networks.history_features(carry["hist"], H, pool), want_x,
                                atol=1e-6)
     np.testing.assert_allclose(pol._blocks.ravel(), want_x, atol=1e-6)
-    assert pol._x0.shape == (H * 30 + (2 if enc[0] == "circle" else 1) + 1,)
+    assert pol._x0.shape == (H * 33 + (2 if enc[0] == "circle" else 1) + 1,)
 
 
 @pytest.mark.parametrize("pool", [1, 3])
@@ -97,7 +97,7 @@ def test_numpy_history_over_long_runs(env, pool, tmp_path):
     rng = np.random.default_rng(5)
     for run in range(2):  # the second after a reset: the history starts again
         pol.reset()
-        seen = rng.normal(0, 3, (8 * H * pool + 5, 30)).astype(np.float32)
+        seen = rng.normal(0, 3, (8 * H * pool + 5, 33)).astype(np.float32)
         want = networks.measurement_history(seen[None], H, pool)[0]
         for i, meas in enumerate(seen):
             pol.step(meas, 0.5)
@@ -118,7 +118,7 @@ def test_export_errors(env, tmp_path):
                              estimator=predictor("estimator", "pd", 1))
     pol = export.load(export.save(export.from_controller(ctrl), tmp_path / "c.npz"))
     with pytest.raises(ValueError, match="finite"):
-        pol.step(np.full(30, np.nan), 0.0)
+        pol.step(np.full(33, np.nan), 0.0)
 
 
 @pytest.mark.parametrize("kind,space,measured,pool,enc", [
@@ -145,7 +145,7 @@ def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, enc,
         pol.reset()
         cpol.reset()
         for i in range(6 * H * pool + 5):
-            meas = rng.normal(0, 1, 30).astype(np.float32)
+            meas = rng.normal(0, 1, 33).astype(np.float32)
             phase = np.float32((0.07 * i) % 1.0)
             want = pol.step(meas, phase).copy()
             got = cpol.step(meas, phase)
@@ -156,7 +156,7 @@ def test_c_export_equals_the_numpy_export(env, kind, space, measured, pool, enc,
             clipped += int((np.abs(want) >= env.torque_limit).sum())
     assert clipped > 0  # the clip was exercised
     with pytest.raises(ValueError, match="finite"):
-        cpol.step(np.full(30, np.nan, np.float32), 0.0)
+        cpol.step(np.full(33, np.nan, np.float32), 0.0)
 
 
 def test_c_sources_compile_into_a_program(env, tmp_path):
@@ -173,10 +173,10 @@ def test_c_sources_compile_into_a_program(env, tmp_path):
     (out / "main.c").write_text(
         '#include <stdio.h>\n#include "sensorloco_controller.h"\n#include "controller_params.h"\n'
         "int main(void) {\n  slc_controller *c = slc_create(SLC_INTS, SLC_FLOATS, SLC_WEIGHTS);\n"
-        "  if (!c) return 2;\n  float meas[30], tau[12];\n"
-        "  for (int k = 0; k < 30; ++k) meas[k] = 0.05f * k - 0.7f;\n"
+        "  if (!c) return 2;\n  float meas[33], tau[12];\n"
+        "  for (int k = 0; k < 33; ++k) meas[k] = 0.05f * k - 0.7f;\n"
         "  for (int i = 0; i < 9; ++i) {\n"
-        "    meas[i % 30] += 0.1f;\n    slc_step(c, meas, 0.1f * i, tau);\n  }\n"
+        "    meas[i % 33] += 0.1f;\n    slc_step(c, meas, 0.1f * i, tau);\n  }\n"
         '  for (int j = 0; j < 12; ++j) printf("%.9g\\n", tau[j]);\n'
         "  slc_free(c);\n  return 0;\n}\n")
     exe = tmp_path / "robot" / "demo"
@@ -185,9 +185,9 @@ def test_c_sources_compile_into_a_program(env, tmp_path):
     got = np.array(subprocess.run([str(exe)], capture_output=True, text=True,
                                   check=True).stdout.split(), np.float32)
     cpol = export_c.CController(exp)
-    meas = (0.05 * np.arange(30) - 0.7).astype(np.float32)
+    meas = (0.05 * np.arange(33) - 0.7).astype(np.float32)
     for i in range(9):
-        meas[i % 30] += np.float32(0.1)
+        meas[i % 33] += np.float32(0.1)
         want = cpol.step(meas, np.float32(0.1) * i)
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
 

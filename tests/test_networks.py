@@ -26,15 +26,15 @@ def test_paper_sizes():
                                        + 3 * 2 * 256)
 
     net, d_in, d_out = N.make_network("estimator", n_hist=10)
-    assert (d_in, d_out) == (301, 43)
+    assert (d_in, d_out) == (331, 43)
     v = N.init_variables(net, d_in, jax.random.key(0))
-    assert _widths(v["params"]) == [(301, 256), (256, 256), (256, 43)]
+    assert _widths(v["params"]) == [(331, 256), (256, 256), (256, 43)]
     assert sorted(v["batch_stats"]) == ["bn_0", "bn_1"]
 
     net, d_in, d_out = N.make_network("end_to_end", "structured", n_hist=10)
-    assert (d_in, d_out) == (301, 36)
+    assert (d_in, d_out) == (331, 36)
     v = N.init_variables(net, d_in, jax.random.key(0))
-    assert _widths(v["params"]["estimator"]) == [(301, 256), (256, 256), (256, 43)]
+    assert _widths(v["params"]["estimator"]) == [(331, 256), (256, 256), (256, 43)]
     assert _widths(v["params"]["policy"]) == [(44, 256), (256, 256), (256, 256), (256, 36)]
     e2e = N.num_params(net, d_in)
     sep = N.num_params(*N.make_network("estimator")[:2]) + \
@@ -65,7 +65,7 @@ def test_circle_phase_is_continuous_across_the_wrap():
     assert np.abs(f[0] - f[1]).max() < 0.01  # 0.999 and 0 are neighbours on the circle
     np.testing.assert_allclose(np.asarray(N.phase_features(jnp.asarray(x), "circle")), f,
                                atol=1e-6)
-    for name, d_in in (("policy", 45), ("estimator", 302), ("end_to_end", 302)):
+    for name, d_in in (("policy", 45), ("estimator", 332), ("end_to_end", 332)):
         net, d, _ = N.make_network(name, n_hist=10, phase_encoding="circle")
         assert d == d_in
     net, d_in, _ = N.make_network("end_to_end", n_hist=1, policy_hidden=(8,),
@@ -75,7 +75,7 @@ def test_circle_phase_is_continuous_across_the_wrap():
     # the Predictor maps the raw [input, phase] itself
     p = N.Predictor(net, v, Normalizer.identity(d_in), Normalizer.identity(12),
                     phase_encoding="circle")
-    raw = np.ones((2, 31), np.float32)
+    raw = np.ones((2, N.MEAS_DIM + 1), np.float32)
     np.testing.assert_allclose(p(raw), net.apply(v, N.phase_features(raw, "circle")),
                                rtol=1e-6)
     with pytest.raises(ValueError, match="phase encoding"):

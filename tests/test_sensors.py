@@ -10,7 +10,7 @@ from mjx_solo import sensors as S
 
 def test_noise_statistics_match_config():
     cfg = S.NoiseConfig()
-    clean = jnp.zeros(S.N_MEAS)
+    clean = jnp.zeros(S.N_RAW)
     n_ep, n_t = 2000, 200
 
     def episode(key):
@@ -36,7 +36,7 @@ def test_noise_statistics_match_config():
 
 def test_noise_is_seeded_and_disable_gives_clean():
     cfg = S.NoiseConfig()
-    clean = jnp.arange(S.N_MEAS, dtype=jnp.float32)
+    clean = jnp.arange(S.N_RAW, dtype=jnp.float32)
     a, _ = S.corrupt(cfg, S.init_sensors(cfg, jax.random.PRNGKey(1)), clean)
     b, _ = S.corrupt(cfg, S.init_sensors(cfg, jax.random.PRNGKey(1)), clean)
     c, _ = S.corrupt(cfg, S.init_sensors(cfg, jax.random.PRNGKey(2)), clean)
@@ -65,5 +65,54 @@ def test_measurement_at_rest(env):
     np.testing.assert_allclose(m[3:6], 0, atol=1e-3)
     np.testing.assert_allclose(m[6:18], np.asarray(s.data.qpos[7:]))
     noisy, s2 = env.measure(s)
-    assert noisy.shape == (30,) and not np.allclose(noisy, m)
+    assert noisy.shape == (33,) and not np.allclose(noisy[:30], m)
+    np.testing.assert_allclose(noisy[30:33], [0, 0, 1], atol=0.01)  # the up vector
     assert not bool(failed)
+
+
+def _rotation_x(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_attitude_filter_tracks_a_rotation_from_gyro_and_accelerometer():
+    """A base rolling at 1 rad/s about x with the accelerometer reading the weight: the
+    up channels follow R^T e_z (the first reading already gives the tilt), and through a
+    second of free fall (acc 0) the gyro alone carries them."""
+    cfg = S.NoiseConfig(enabled=False)
+    st = S.init_sensors(cfg, jax.random.PRNGKey(0))
+    rate, dt, roll0 = 1.0, 1e-3, 0.3
+    step = jax.jit(lambda st, clean, t: S.measure(cfg, st, clean, t))
+    errs = []
+    for i in range(2000):
+        t = i * dt
+        up_true = _rotation_x(roll0 + rate * t).T @ np.array([0.0, 0.0, 1.0])
+        acc = S.GRAVITY * up_true if i < 1000 else np.zeros(3)  # then free fall
+        clean = np.concatenate([acc, [rate, 0.0, 0.0], np.zeros(24)]).astype(np.float32)
+        m, st = step(st, jnp.asarray(clean), t)
+        errs.append(np.linalg.norm(np.asarray(m[30:33]) - up_true))
+    errs = np.array(errs)
+    assert errs[0] < 1e-5  # the first reading's direction
+    assert errs[:1000].max() < 2e-3 and errs[1000:].max() < 3e-3
+
+
+def test_attitude_filter_corrects_a_wrong_start_and_can_be_off():
+    """From a wrong up vector the correction converges with time constant tau; with
+    attitude_tau 0 the up channels read zeros."""
+    cfg = S.NoiseConfig(enabled=False)
+    st = S.init_sensors(cfg, jax.random.PRNGKey(0)).replace(
+        up=jnp.array([0.0, np.sin(0.2), np.cos(0.2)]), weight=jnp.asarray(1e4))
+    clean = jnp.concatenate([jnp.array([0.0, 0.0, S.GRAVITY]), jnp.zeros(27)])
+    step = jax.jit(lambda st, t: S.measure(cfg, st, clean, t))
+    tilt = []
+    for i in range(1001):
+        m, st = step(st, i * 1e-3)
+        tilt.append(np.arcsin(float(m[31])))
+    # first-order decay: after one tau (500 samples) about e^-1 of the 0.2 rad is left
+    assert 0.2 * np.exp(-1) * 0.9 < tilt[500] < 0.2 * np.exp(-1) * 1.1
+    assert tilt[1000] < 0.2 * np.exp(-2) * 1.1
+    off = S.NoiseConfig(attitude_tau=0.0)
+    m, _ = S.measure(off, S.init_sensors(off, jax.random.PRNGKey(0)), clean, 0.0)
+    np.testing.assert_array_equal(np.asarray(m[30:33]), 0.0)
+    with pytest.raises(ValueError, match="attitude_gate"):
+        S.NoiseConfig(attitude_gate=0.0).validate()

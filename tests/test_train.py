@@ -174,16 +174,16 @@ def test_estimator_and_end_to_end(data):
     for name, d_out in (("estimator", 43), ("end_to_end", 36)):
         cfg = replace(TINY, network=name, action_space="structured", epochs=1)
         x, y = T.inputs_targets(cfg, data)
-        assert x.shape == (20, 50, 3 * 30 + 1) and y.shape == (20, 50, d_out)
-        np.testing.assert_array_equal(x[:, :, -31:-1], data["meas"])  # current step last
+        assert x.shape == (20, 50, 3 * 33 + 1) and y.shape == (20, 50, d_out)
+        np.testing.assert_array_equal(x[:, :, -34:-1], data["meas"])  # current step last
         r = T.train(cfg, data, verbose=False)
         assert np.isfinite(r.curves["test_loss"][0]).all()
         assert r.predictor()(x[0, 0]).shape == (d_out,)
     # a pooled history: same width, the predictor knows its pool (the controller needs it)
     cfg = replace(TINY, network="estimator", hist_pool=5, epochs=1)
     x, _ = T.inputs_targets(cfg, data)
-    assert x.shape == (20, 50, 3 * 30 + 1)
-    np.testing.assert_allclose(x[:, 20, -31:-1], data["meas"][:, 16:21].mean(1), atol=1e-5)
+    assert x.shape == (20, 50, 3 * 33 + 1)
+    np.testing.assert_allclose(x[:, 20, -34:-1], data["meas"][:, 16:21].mean(1), atol=1e-5)
     r = T.train(cfg, data, verbose=False)
     assert r.predictor().hist_pool == 5
     assert T.TrainConfig.from_json(cfg.to_json()).hist_pool == 5
@@ -311,7 +311,7 @@ def test_start_restarts_add_cold_starts_inside_the_training_rollouts(data):
     """Windows from drawn steps, as rollouts of their own: the history of a window's
     first step is its first measurement repeated (a closed-loop start there)."""
     w = T.restart_windows(data, np.array([2, 5]), 3, 10, seed=0)
-    assert w["meas"].shape == (6, 10, 30) and list(w["rollout_id"]) == [2, 2, 2, 5, 5, 5]
+    assert w["meas"].shape == (6, 10, 33) and list(w["rollout_id"]) == [2, 2, 2, 5, 5, 5]
     again = T.restart_windows(data, np.array([2, 5]), 3, 10, seed=0)
     np.testing.assert_array_equal(again["meas"], w["meas"])  # fixed by the seed
     for j in range(6):  # each window is a slice of its rollout

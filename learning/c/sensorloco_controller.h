@@ -8,7 +8,7 @@
  *
  *   slc_controller *c = slc_create(SLC_INTS, SLC_FLOATS, SLC_WEIGHTS);  // the params
  *   float tau[12];                                                     // header, or
- *   slc_step(c, meas, phase, tau);  // meas[30] = [acc, gyro, q, v], phase in [0, 1)
+ *   slc_step(c, meas, phase, tau);  // meas[33] = [acc, gyro, q, v, up], phase in [0, 1)
  *
  * Parameter layout (written by learning.export_c):
  *   ints    = {version, kind (0 estimator, 1 end_to_end), space (0 torque, 1 pd,
@@ -30,8 +30,8 @@
 extern "C" {
 #endif
 
-#define SLC_VERSION 2
-#define SLC_MEAS_DIM 30
+#define SLC_VERSION 3
+#define SLC_MEAS_DIM 33
 #define SLC_N_JOINTS 12
 
 typedef struct slc_controller slc_controller;
@@ -41,13 +41,13 @@ slc_controller *slc_create(const int32_t *ints, const float *floats, const float
 void slc_free(slc_controller *c);
 /* Forget the history: the next step fills it with its measurement. */
 void slc_reset(slc_controller *c);
-/* One control step: tau[12] from meas[30] and the gait phase; 0, or -1 on a
+/* One control step: tau[12] from meas[33] and the gait phase; 0, or -1 on a
  * non-finite measurement (tau then untouched). */
 int slc_step(slc_controller *c, const float *meas, float phase, float *tau);
 /* The first stage's output: the estimator's state estimate (43), the end-to-end
  * network's latent; n receives its width. */
 const float *slc_first_output(const slc_controller *c, int *n);
-/* The first stage's input (the history features, n_hist * 30, then the phase's). */
+/* The first stage's input (the history features, n_hist * 33, then the phase's). */
 const float *slc_history(const slc_controller *c, int *n);
 /* Steps between exact re-summations of the pooled running sums (default 100000). */
 void slc_set_resum_every(slc_controller *c, long n);
