@@ -158,7 +158,9 @@ def _force_map(problem, x):
 
 def f_step(problem, cfg: CentroidalConfig, rv, x, f, P):
     """Approximate minimiser over the cones of L for fixed x: cfg.inner_iters steps of
-    accelerated projected gradient, warm-started at f."""
+    accelerated projected gradient, warm-started at f. Returns the forces, the force map
+    M at x and a (N, 6), the state's side of the (cd, h) dynamics rows (D = a - M f),
+    over-relaxed with cfg.relax against the forces f it started from."""
     rv = rv[3:]
     rho_v, rho_h = rv[0], rv[3]
     w = jnp.asarray(cfg.weights.force)
@@ -166,6 +168,8 @@ def f_step(problem, cfg: CentroidalConfig, rv, x, f, P):
     r, M, Mt = _force_map(problem, x)
     a = jnp.concatenate([x[1:, 3:6] - x[:-1, 3:6] - dynamics.GRAVITY * problem.dt[:, None],
                          x[1:, 6:9] - x[:-1, 6:9]], -1)
+    if cfg.relax != 1.0:
+        a = cfg.relax * a + (1.0 - cfg.relax) * M(f)
     y_target = a + P[:, 3:9]
     # Lipschitz bound: ||R^1/2 M||^2 <= dt^2 (max(rho_v sum n, rho_h sum n |r|^2)
     #                                          + sqrt(rho_v rho_h) |sum n r|).
@@ -191,18 +195,24 @@ def f_step(problem, cfg: CentroidalConfig, rv, x, f, P):
         return (f_new, f_new + beta * (f_new - f_prev)), None
 
     (f_out, _), _ = jax.lax.scan(body, (f * mask, f * mask), None, length=cfg.inner_iters)
-    return f_out, M
+    return f_out, M, a
 
 
 def _admm_iteration(problem, cfg, lo, hi, s: Solution) -> Solution:
     rv = _rho_rows(cfg, s.rho_factor)
     x = x_step(problem, cfg, rv, s.f, s.P, s.z, s.U)
-    f, M = f_step(problem, cfg, rv, x, s.f, s.P)
+    f, M, a = f_step(problem, cfg, rv, x, s.f, s.P)
     c = x[:, :3]
-    z = jnp.clip(c + s.U, lo, hi).at[0].set(c[0])
+    # over-relaxation (Boyd et al. 2011, 3.4.3): the z-step and the duals see
+    # relax * (the new state's side) + (1 - relax) * (the other block's previous side)
+    c_rel = c if cfg.relax == 1.0 else cfg.relax * c + (1.0 - cfg.relax) * s.z
+    z = jnp.clip(c_rel + s.U, lo, hi).at[0].set(c[0])
     r = dynamics.residual(x, f, problem.contact, problem.feet, problem.dt)
-    gap = c - z
-    P, U = s.P + r, s.U + gap
+    gap = c - z  # the true residuals decide convergence, the relaxed ones update the duals
+    if cfg.relax == 1.0:
+        P, U = s.P + r, s.U + gap
+    else:
+        P, U = s.P + r.at[:, 3:9].set(a - M(f)), s.U + (c_rel - z)
     primal = jnp.sqrt(jnp.sum(r**2) + jnp.sum(gap**2))
     dual = jnp.sqrt(jnp.sum((rv[3:] * (M(f) - M(s.f))) ** 2) + jnp.sum((rv[0] * (z - s.z)) ** 2))
     scale = jnp.maximum(jnp.sqrt(jnp.sum((rv * P) ** 2)), 1.0)

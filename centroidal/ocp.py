@@ -87,6 +87,9 @@ class CentroidalConfig:
     tol_dual: float = 1e-2  # and dual residual < tol_dual * ||multipliers rho P||
     balance: float = 10.0  # residual balancing: rho x2 / x0.5 when one relative residual
     #                        exceeds the other this many times (0 disables it)
+    relax: float = 1.0  # over-relaxation alpha of the state block (admm.py; 1: plain ADMM:
+    #                     1.8 cut perturbed jump solves 37 -> 30 iterations but its closed
+    #                     loop fell, see README)
     # Under vmap (see admm.solve): the whole batch runs lockstep_iters iterations
     # together, then the problems still going are gathered, straggler_chunk of the batch
     # at a time, and finished alone (batching.plain: 0 or >= max_iters, plain vmap).
@@ -101,6 +104,8 @@ class CentroidalConfig:
                              f"{self.rho_scale}")
         if self.max_iters < 1 or self.inner_iters < 1:
             raise ValueError("max_iters and inner_iters must be >= 1")
+        if not 0.0 < self.relax < 2.0:
+            raise ValueError(f"over-relaxation relax must lie in (0, 2), got {self.relax}")
         batching.check_settings("CentroidalConfig", self.lockstep_iters, self.straggler_chunk)
         if not (self.box_xy > 0 and self.box_z[0] < self.box_z[1]):
             raise ValueError("the CoM box needs box_xy > 0 and box_z[0] < box_z[1]")

@@ -245,6 +245,8 @@ def test_bad_inputs_raise_clear_errors():
         ocp.default_config("trot", mu=float("nan"))
     with pytest.raises(ValueError, match="straggler_chunk"):
         ocp.default_config("trot", straggler_chunk=0.0)
+    with pytest.raises(ValueError, match="over-relaxation"):
+        ocp.default_config("trot", relax=2.0)
     gait, cfg = get_gait("trot"), ocp.default_config("trot")
     bad = scenarios.standing_state().at[4].set(jnp.nan)
     with pytest.raises(ValueError, match="non-finite"):
@@ -255,6 +257,25 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="intervals"):
         ocp.build_problem(gait, cfg, plan_jump, scenarios.standing_state(),
                           jnp.array([1.0, 0, 0, 0]), jnp.zeros(3))
+
+
+def test_over_relaxation_cuts_iterations_to_the_same_plan():
+    """CentroidalConfig.relax (off by default): on a jump replan from a perturbed state
+    (the benchmark's noise), 1.8 needs fewer iterations than plain ADMM (measured 37 ->
+    30 on 32 states), feasible, to the same plan within the stopping rule's accuracy."""
+    gait, cfg = get_gait("jump"), ocp.default_config("jump")
+    probs, sols = scenarios.follow_plans(gait, cfg, [0.3, 0.0, 0.0], 4, _solver(cfg))
+    noise = np.random.default_rng(1).normal(size=9) * np.repeat([0.005, 0.05, 0.005], 3)
+    p = probs[-1].replace(x0=probs[-1].x0 + jnp.asarray(noise, probs[-1].x0.dtype))
+    out = {rx: _solver(replace(cfg, relax=rx))(p, sols[-2]) for rx in (1.0, 1.8)}
+    plain, relaxed = out[1.0], out[1.8]
+    assert bool(plain.converged) and bool(relaxed.converged)
+    assert int(relaxed.iters) < int(plain.iters), (int(relaxed.iters), int(plain.iters))
+    r = dynamics.residual(relaxed.x, relaxed.f, p.contact, p.feet, p.dt)
+    assert float(jnp.linalg.norm(r)) < 1e-3
+    assert float(dynamics.cone_violation(relaxed.f, cfg.mu).max()) < 1e-6
+    assert float(jnp.abs(relaxed.x[:, :3] - plain.x[:, :3]).max()) < 1e-2
+    assert abs(float(relaxed.cost) - float(plain.cost)) < 0.01 * float(plain.cost)
 
 
 def test_config_is_hashable_and_static():
