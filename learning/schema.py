@@ -68,7 +68,9 @@ def _check(a, shape, dtype, name, where):
     if not isinstance(a, np.ndarray):
         raise ValueError(f"{where}: field {name!r} is {type(a).__name__}, not an array")
     if a.shape != shape:
-        raise ValueError(f"{where}: field {name!r} has shape {a.shape}, expected {shape}")
+        hint = (" (30 channels: collected before the IMU attitude channels of 2026-12-23; "
+                "collect it again)" if name == "meas" and a.shape[-1:] == (30,) else "")
+        raise ValueError(f"{where}: field {name!r} has shape {a.shape}, expected {shape}{hint}")
     if a.dtype != dtype:
         raise ValueError(f"{where}: field {name!r} has dtype {a.dtype}, expected {dtype}")
     if a.dtype.kind == "f" and not np.isfinite(a).all():

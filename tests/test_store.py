@@ -96,6 +96,9 @@ def test_a_shard_that_breaks_the_schema_is_named(tmp_path):
     bad["meas"] = bad["meas"][..., :29]
     with pytest.raises(ValueError, match=r"shard 0: field 'meas' has shape \(2, 5, 29\)"):
         w.write(0, bad, 0)
+    bad["meas"] = fake(2)["meas"][..., :30]  # a dataset of the paper's 30 channels
+    with pytest.raises(ValueError, match="before the IMU attitude channels"):
+        w.write(0, bad, 0)
     bad = fake(2)
     bad["tau"][0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="'tau' has non-finite"):
