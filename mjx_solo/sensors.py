@@ -46,12 +46,12 @@ import jax
 import jax.numpy as jnp
 
 from mjx_solo import pytree
+from mjx_solo.constants import GRAVITY
 
 N_RAW = 30  # the paper's channels: accelerometer, gyro, encoders
 N_MEAS = N_RAW + 3  # and the attitude filter's up vector
 MEAS_SLICES = {"acc": slice(0, 3), "gyro": slice(3, 6), "q": slice(6, 18),
                "v": slice(18, 30), "up": slice(30, 33)}
-GRAVITY = 9.81
 
 
 @dataclass(frozen=True)
