@@ -74,11 +74,21 @@ def _skew(v):
                       jnp.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
-def _linear_dynamics(problem: CentroidalProblem, f):
-    """A (N, 9, 9), b (N, 9) with step(x_k, f_k) = A_k x_k + b_k for fixed forces."""
+def _forcing(problem: CentroidalProblem, f):
+    """F (N, 3) total force / mass per interval and b (N, 9), the dynamics' affine part:
+    step(x_k, f_k) = A_k x_k + b_k for fixed forces."""
     fs = f * problem.contact[:-1, :, None]
     F = fs.sum(1)
     tau = jnp.cross(problem.feet[:-1], fs).sum(1)
+    b = jnp.concatenate([jnp.zeros_like(F), (F + dynamics.GRAVITY) * problem.dt[:, None],
+                         tau * problem.dt[:, None]], -1)
+    return F, b
+
+
+def _linear_dynamics(problem: CentroidalProblem, f):
+    """A (N, 9, 9), b (N, 9) with step(x_k, f_k) = A_k x_k + b_k for fixed forces, as
+    dense matrices (the Riccati sweep applies A_k by _apply_A / _apply_At instead)."""
+    F, b = _forcing(problem, f)
     dt = problem.dt[:, None, None]
     n = dt.shape[0]
     eye3 = jnp.broadcast_to(jnp.eye(3), (n, 3, 3))
@@ -87,9 +97,24 @@ def _linear_dynamics(problem: CentroidalProblem, f):
         jnp.concatenate([zero, dt * eye3, zero], -1),
         jnp.concatenate([zero, zero, zero], -1),
         jnp.concatenate([dt * _skew(F), zero, zero], -1)], -2)
-    b = jnp.concatenate([jnp.zeros_like(F), (F + dynamics.GRAVITY) * problem.dt[:, None],
-                         tau * problem.dt[:, None]], -1)
     return A, b
+
+
+# A_k = [[I, dt I, 0], [0, I, 0], [dt [F]x, 0, I]]: the CoM rows integrate the velocity,
+# the momentum rows pick up (p - c) x f's -c x F = F x c. Applied block by block it
+# costs two 3 x 3 products where a dense 9 x 9 one costs 27: the sweep's A^T M A
+# dropped from 1,458 to about 160 multiply-adds per knot.
+def _apply_A(x, F, dt):
+    """A_k x for one interval: x (9,), F (3,) its total force / mass, dt ()."""
+    c, cd, h = x[0:3], x[3:6], x[6:9]
+    return jnp.concatenate([c + dt * cd, cd, h + dt * jnp.cross(F, c)])
+
+
+def _apply_At(X, F, dt):
+    """A_k^T X for one interval: X (9, m)."""
+    Xc, Xcd, Xh = X[0:3], X[3:6], X[6:9]
+    # [F]x^T Xh = -F x Xh, column by column = Xh x F
+    return jnp.concatenate([Xc + dt * jnp.cross(Xh.T, F).T, Xcd + dt * Xc, Xh], 0)
 
 
 def spd_inverse(A):
@@ -110,7 +135,7 @@ def spd_inverse(A):
 
 def x_step(problem, cfg: CentroidalConfig, rv, f, P, z, U):
     """Exact minimiser over x of L for fixed f, z (Riccati sweep); x_0 = problem.x0."""
-    A, b = _linear_dynamics(problem, f)
+    F, b = _forcing(problem, f)
     d = b - P
     q = state_weights(cfg, problem.dt.shape[0])
     h_diag = 2.0 * q + rv[0] * _E_C  # (N+1, 9) stage Hessians (row 0 unused)
@@ -118,25 +143,25 @@ def x_step(problem, cfg: CentroidalConfig, rv, f, P, z, U):
 
     def back(carry, k_in):
         S, s = carry
-        A_k, d_k, h_k, g_k = k_in
+        F_k, dt_k, d_k, h_k, g_k = k_in
         G = spd_inverse(jnp.diag(rv) + S)
         G = 0.5 * (G + G.T)
         Mr = rv[:, None] * (G @ S)  # R G S, symmetric
         Mr = 0.5 * (Mr + Mr.T)
-        S_new = jnp.diag(h_k) + A_k.T @ Mr @ A_k
-        s_new = g_k - A_k.T @ (Mr @ d_k - rv * (G @ s))
+        S_new = jnp.diag(h_k) + _apply_At(_apply_At(Mr, F_k, dt_k).T, F_k, dt_k)
+        s_new = g_k - _apply_At((Mr @ d_k - rv * (G @ s))[:, None], F_k, dt_k)[:, 0]
         return (S_new, s_new), (G, s)
 
     init = (jnp.diag(h_diag[-1]), g[-1])
-    _, (G, s_next) = jax.lax.scan(back, init, (A, d, h_diag[:-1], g[:-1]),
+    _, (G, s_next) = jax.lax.scan(back, init, (F, problem.dt, d, h_diag[:-1], g[:-1]),
                                   reverse=True, unroll=True)
 
     def fwd(x_k, k_in):
-        G_k, s_k, A_k, d_k = k_in
-        x1 = G_k @ (rv * (A_k @ x_k + d_k) + s_k)
+        G_k, s_k, F_k, dt_k, d_k = k_in
+        x1 = G_k @ (rv * (_apply_A(x_k, F_k, dt_k) + d_k) + s_k)
         return x1, x1
 
-    _, xs = jax.lax.scan(fwd, problem.x0, (G, s_next, A, d), unroll=True)
+    _, xs = jax.lax.scan(fwd, problem.x0, (G, s_next, F, problem.dt, d), unroll=True)
     return jnp.concatenate([problem.x0[None], xs], 0)
 
 

@@ -297,6 +297,34 @@ def test_spd_inverse_matches_numpy():
             np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
 
 
+def test_structured_dynamics_products_match_the_dense_matrices():
+    """The Riccati sweep applies A_k block by block (admm._apply_A / _apply_At); they equal
+    the dense A_k of _linear_dynamics on every interval of a trot plan, forces in and
+    out of contact, vector and matrix operands."""
+    gait, cfg = get_gait("trot"), ocp.default_config("trot")
+    p = scenarios.nominal_problem(gait, cfg, [0.5, 0.2, 0.3], t0=0.1)
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        p = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64)
+                         if jnp.issubdtype(a.dtype, jnp.floating) else a, p)
+        n = p.dt.shape[0]
+        f = jnp.asarray(rng.normal(size=(n, 4, 3)) * 3.0)
+        A, b = admm._linear_dynamics(p, f)
+        F, b2 = admm._forcing(p, f)
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(b2))
+        x = jnp.asarray(rng.normal(size=(n, 9)))
+        X = jnp.asarray(rng.normal(size=(n, 9, 5)))
+        for k in range(n):
+            np.testing.assert_allclose(admm._apply_A(x[k], F[k], p.dt[k]), A[k] @ x[k],
+                                       rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(admm._apply_At(X[k], F[k], p.dt[k]), A[k].T @ X[k],
+                                       rtol=1e-13, atol=1e-13)
+        # and the step they stand for is the dynamics' own
+        pred = jax.vmap(dynamics.step)(x, f, p.contact[:-1], p.feet[:-1], p.dt)
+        np.testing.assert_allclose(jnp.einsum("kij,kj->ki", A, x) + b, pred, rtol=1e-12,
+                                   atol=1e-12)
+
+
 def test_adjoint_duals_recover_the_multipliers_at_an_optimum():
     """experiments.warm_start_variants recomputes dynamics multipliers from (x, f) by the
     adjoint recursion; at a tightly converged solution they are the solver's own."""
