@@ -117,24 +117,39 @@ def _apply_At(X, F, dt):
     return jnp.concatenate([Xc + dt * jnp.cross(Xh.T, F).T, Xcd + dt * Xc, Xh], 0)
 
 
-def spd_inverse(A):
-    """Inverse of a small symmetric positive-definite matrix (n, n) by Gauss-Jordan
-    elimination without pivoting, unrolled in plain jnp ops. For SPD matrices every
-    pivot is positive and elimination without pivoting is as stable as Cholesky. It
-    replaces jnp.linalg.inv (an LU custom call per matrix) in the Riccati sweep: the
-    same solution, and a jump solve on 2 CPU cores 4.28 -> 3.12 ms (trot 2.34 -> 1.47)."""
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"spd_inverse takes one square matrix (vmap for a batch), got {A.shape}")
+def spd_solve(A, B):
+    """A^-1 B for a small symmetric positive-definite A (n, n) and B (n, m), by Gauss-Jordan
+    elimination of [A | B] without pivoting, unrolled in plain jnp ops. For SPD matrices
+    every pivot is positive and elimination without pivoting is as stable as Cholesky.
+    In the Riccati sweep it replaces jnp.linalg.inv (an LU custom call per matrix: a jump
+    solve on 2 CPU cores 4.28 -> 3.12 ms with an inverse by the same elimination) and,
+    solving for [S | s] at once, the products G S and G s after it (2.46 -> 1.89 ms, the same 37 iterations)."""
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(f"spd_solve takes one square matrix and one right-hand side matrix "
+                         f"of as many rows (vmap for a batch), got {A.shape} and {B.shape}")
     n = A.shape[-1]
-    M = jnp.concatenate([A, jnp.eye(n, dtype=A.dtype)], -1)
+    M = jnp.concatenate([A, B], -1)
     for k in range(n):
         row = M[k] / M[k, k]
         M = (M - jnp.outer(M[:, k], row)).at[k].set(row)
     return M[:, n:]
 
 
+def spd_inverse(A):
+    """Inverse of a small SPD matrix (n, n): spd_solve(A, I)."""
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"spd_inverse takes one square matrix (vmap for a batch), got {A.shape}")
+    return spd_solve(A, jnp.eye(A.shape[0], dtype=A.dtype))
+
+
 def x_step(problem, cfg: CentroidalConfig, rv, f, P, z, U):
-    """Exact minimiser over x of L for fixed f, z (Riccati sweep); x_0 = problem.x0."""
+    """Exact minimiser over x of L for fixed f, z (Riccati sweep); x_0 = problem.x0.
+
+    With R = diag(rv), cost-to-go S_{k+1}, s_{k+1} and G = (R + S_{k+1})^-1, the knot
+    after x_k is x_{k+1} = G (R w + s_{k+1}), w = A_k x_k + d_k, and x_k's cost-to-go is
+    S_k = H_k + A_k^T R G S_{k+1} A_k, s_k = g_k - A_k^T (R G S_{k+1} d_k - R G s_{k+1}).
+    One elimination gives G S and G s; the forward pass uses G R = I - G S:
+    x_{k+1} = w - (G S) w + G s (its rounding is eps |w|, that of w itself)."""
     F, b = _forcing(problem, f)
     d = b - P
     q = state_weights(cfg, problem.dt.shape[0])
@@ -144,24 +159,25 @@ def x_step(problem, cfg: CentroidalConfig, rv, f, P, z, U):
     def back(carry, k_in):
         S, s = carry
         F_k, dt_k, d_k, h_k, g_k = k_in
-        G = spd_inverse(jnp.diag(rv) + S)
-        G = 0.5 * (G + G.T)
-        Mr = rv[:, None] * (G @ S)  # R G S, symmetric
+        Y = spd_solve(jnp.diag(rv) + S, jnp.concatenate([S, s[:, None]], 1))
+        GS, Gs = Y[:, :-1], Y[:, -1]
+        Mr = rv[:, None] * GS  # R G S, symmetric
         Mr = 0.5 * (Mr + Mr.T)
         S_new = jnp.diag(h_k) + _apply_At(_apply_At(Mr, F_k, dt_k).T, F_k, dt_k)
-        s_new = g_k - _apply_At((Mr @ d_k - rv * (G @ s))[:, None], F_k, dt_k)[:, 0]
-        return (S_new, s_new), (G, s)
+        s_new = g_k - _apply_At((Mr @ d_k - rv * Gs)[:, None], F_k, dt_k)[:, 0]
+        return (S_new, s_new), (GS, Gs)
 
     init = (jnp.diag(h_diag[-1]), g[-1])
-    _, (G, s_next) = jax.lax.scan(back, init, (F, problem.dt, d, h_diag[:-1], g[:-1]),
-                                  reverse=True, unroll=True)
+    _, (GS, Gs) = jax.lax.scan(back, init, (F, problem.dt, d, h_diag[:-1], g[:-1]),
+                               reverse=True, unroll=True)
 
     def fwd(x_k, k_in):
-        G_k, s_k, F_k, dt_k, d_k = k_in
-        x1 = G_k @ (rv * (_apply_A(x_k, F_k, dt_k) + d_k) + s_k)
+        GS_k, Gs_k, F_k, dt_k, d_k = k_in
+        w = _apply_A(x_k, F_k, dt_k) + d_k
+        x1 = w - GS_k @ w + Gs_k
         return x1, x1
 
-    _, xs = jax.lax.scan(fwd, problem.x0, (G, s_next, F, problem.dt, d), unroll=True)
+    _, xs = jax.lax.scan(fwd, problem.x0, (GS, Gs, F, problem.dt, d), unroll=True)
     return jnp.concatenate([problem.x0[None], xs], 0)
 
 

@@ -284,7 +284,7 @@ def test_config_is_hashable_and_static():
 
 
 def test_spd_inverse_matches_numpy():
-    """The Riccati sweep's unpivoted Gauss-Jordan inverse, on SPD matrices of the sweep's
+    """The Riccati sweep's unpivoted Gauss-Jordan inverse and solve, on SPD matrices of the sweep's
     kind (a large diagonal penalty plus a PSD cost-to-go), float64 and float32."""
     rng = np.random.default_rng(0)
     for dtype, rtol in ((np.float64, 1e-10), (np.float32, 1e-4)):
@@ -295,6 +295,13 @@ def test_spd_inverse_matches_numpy():
                 got = np.asarray(admm.spd_inverse(jnp.asarray(A, dtype)))
             want = np.linalg.inv(A)
             np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
+            B = rng.normal(size=(9, 10))
+            with jax.enable_x64(dtype == np.float64):
+                got = np.asarray(admm.spd_solve(jnp.asarray(A, dtype), jnp.asarray(B, dtype)))
+            want = np.linalg.solve(A, B)
+            np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
+    with pytest.raises(ValueError, match="as many rows"):
+        admm.spd_solve(jnp.eye(3), jnp.ones((4, 2)))
 
 
 def test_structured_dynamics_products_match_the_dense_matrices():
