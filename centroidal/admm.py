@@ -123,7 +123,8 @@ def spd_solve(A, B):
     every pivot is positive and elimination without pivoting is as stable as Cholesky.
     In the Riccati sweep it replaces jnp.linalg.inv (an LU custom call per matrix: a jump
     solve on 2 CPU cores 4.28 -> 3.12 ms with an inverse by the same elimination) and,
-    solving for [S | s] at once, the products G S and G s after it (2.46 -> 1.89 ms, the same 37 iterations)."""
+    solving for [S | s] at once, the products G S and G s after it (2.46 -> 1.89 ms, the
+    same 37 iterations)."""
     if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
         raise ValueError(f"spd_solve takes one square matrix and one right-hand side matrix "
                          f"of as many rows (vmap for a batch), got {A.shape} and {B.shape}")
