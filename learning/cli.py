@@ -216,7 +216,8 @@ def cmd_train(a) -> None:
               input_noise=a.input_noise, start_oversample=a.start_oversample,
               start_window_ms=a.start_window_ms, precise_bn=a.precise_bn,
               state_from=a.state_from or "", start_restarts=a.start_restarts,
-              phase_encoding=a.phase_encoding, vector_floor=a.vector_floor)
+              phase_encoding=a.phase_encoding, vector_floor=a.vector_floor,
+              orientation_floor=a.orientation_floor)
     if a.policy_hidden:
         kw["policy_hidden"] = tuple(a.policy_hidden)
     if a.estimator_hidden:
@@ -384,6 +385,10 @@ def parser() -> argparse.ArgumentParser:
                    help="policy: inside the base linear and the base angular velocity, no "
                         "component's input std below FRACTION of the vector's largest "
                         "(a sagittal gait's near-constant sideways velocity)")
+    t.add_argument("--orientation-floor", type=float, default=0.0, metavar="FRACTION",
+                   help="policy: inside the yaw-free orientation quaternion's x, y, z, no "
+                        "component's input std below FRACTION of the largest (trot's "
+                        "pitch and z vary far less than its roll)")
     t.add_argument("--policy-hidden", type=int, nargs="+", default=None)
     t.add_argument("--estimator-hidden", type=int, nargs="+", default=None)
     t.add_argument("--stop-after", type=int, default=None, help="epochs in this call")

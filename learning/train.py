@@ -111,6 +111,12 @@ class TrainConfig:
     # sets the floor and the horizontal feedback it needs is scaled down (README).
     # 0: none (the paper).
     vector_floor: float = 0.0
+    # The same floor inside the yaw-free orientation quaternion's x, y, z (policy only):
+    # on trot its pitch (y) and second-order z vary 6x and 20x less than its roll (x), so
+    # an estimator's closed-loop error of a few hundredths of a degree in them reaches the
+    # policy as several stds (experiments.estimator_ablation: the true orientation lifts
+    # trot pairs from 85.7% / 95.9% to 98.0% / 100%). 0: none (the paper).
+    orientation_floor: float = 0.0
 
     def __post_init__(self):
         networks.make_network(self.network, self.action_space, self.n_hist,
@@ -138,6 +144,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.vector_floor must be in [0, 1], and 0 for a "
                              f"{self.network} network (it floors the state input of a "
                              f"policy), got {self.vector_floor}")
+        if not 0 <= self.orientation_floor <= 1 or (self.orientation_floor
+                                                     and self.network != "policy"):
+            raise ValueError(f"TrainConfig.orientation_floor must be in [0, 1], and 0 for a "
+                             f"{self.network} network (it floors the state input of a "
+                             f"policy), got {self.orientation_floor}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
             raise ValueError(f"need 0 < test_fraction < 1 and lr > 0, got "
                              f"{self.test_fraction}, {self.lr}")
@@ -167,6 +178,9 @@ LR_SCHEDULES = ("constant", "cosine")
 # the state's 3-vectors (mjx_solo.env.SoloEnv.state_vector): base linear velocity and
 # base angular velocity, base frame (TrainConfig.vector_floor)
 VECTOR_GROUPS = ((5, 6, 7), (8, 9, 10))
+# the x, y, z of the yaw-free base orientation quaternion wxyz at [1:5]
+# (TrainConfig.orientation_floor)
+ORIENTATION_GROUPS = ((2, 3, 4),)
 
 
 def lr_scale(schedule: str, epoch: int, epochs: int) -> float:
@@ -301,6 +315,8 @@ def prepare(config: TrainConfig, arrays: dict, norms=None, groups=None, check_no
     in_n, out_n = Normalizer.fit(x[tr]), Normalizer.fit(y[tr])
     if config.vector_floor:
         in_n = in_n.floor_within(VECTOR_GROUPS, config.vector_floor)
+    if config.orientation_floor:
+        in_n = in_n.floor_within(ORIENTATION_GROUPS, config.orientation_floor)
     if norms is not None and not check_norms:
         in_n, out_n = norms
     elif norms is not None:  # resume: the saved ones, if this is the same data

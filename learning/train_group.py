@@ -52,7 +52,8 @@ from learning import train as T
 # data (normalizers, samples), its loss columns, its noise or its learning rate, not the
 # compiled network or the schedule of epochs
 MEMBER_FIELDS = ("action_space", "input_noise", "lr_schedule", "vector_floor",
-                 "start_oversample", "start_window_ms", "start_restarts")
+                 "orientation_floor", "start_oversample", "start_window_ms",
+                 "start_restarts")
 
 
 def _check(configs, shared_data: bool) -> None:

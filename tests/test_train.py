@@ -307,6 +307,24 @@ def test_vector_floor_widens_the_small_components_of_the_state_vectors(data):
             replace(TINY, **bad)
 
 
+def test_orientation_floor_widens_the_small_components_of_the_orientation(data):
+    """orientation_floor: inside the yaw-free quaternion's x, y, z (state 2:5) the
+    policy's input std of z (scaled down to 1/100 here) is floored at the fraction of
+    the largest; every other input keeps its statistics."""
+    small = {**data, "state": data["state"].copy()}
+    small["state"][..., 4] *= 0.01
+    _, in0, *_ = T.prepare(TINY, small)
+    _, in_n, *_ = T.prepare(replace(TINY, orientation_floor=0.25), small)
+    std0, std = np.asarray(in0.std), np.asarray(in_n.std)
+    assert std0[4] < 0.02 * std0[2:5].max()
+    assert std[4] == pytest.approx(0.25 * std0[2:5].max(), rel=1e-6)
+    keep = ~np.isin(np.arange(44), [2, 3, 4]) | (std0 >= 0.25 * std0[2:5].max())
+    np.testing.assert_array_equal(std[keep], std0[keep])
+    for bad in (dict(orientation_floor=-0.1), dict(orientation_floor=0.25, network="estimator")):
+        with pytest.raises(ValueError, match="orientation_floor"):
+            replace(TINY, **bad)
+
+
 def test_start_restarts_add_cold_starts_inside_the_training_rollouts(data):
     """Windows from drawn steps, as rollouts of their own: the history of a window's
     first step is its first measurement repeated (a closed-loop start there)."""
