@@ -53,7 +53,7 @@ NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy
 # from before an option existed was trained with its default)
 TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=1,
                       start_window_ms=300, lr_schedule="constant", precise_bn=False,
-                      phase_encoding="linear", vector_floor=0.0)
+                      phase_encoding="linear", vector_floor=0.0, orientation_floor=0.0)
 # what a train marker records beyond TrainConfig's fields, with the value of a marker
 # from before it existed
 MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear")
@@ -211,6 +211,11 @@ def parse(argv=None) -> argparse.Namespace:
                         "velocity no input std below F x the vector's largest (learning.cli "
                         "train --vector-floor; not in the paper: 0); F for every gait, "
                         "GAIT=F for one")
+    p.add_argument("--orientation-floor", nargs="+", default=["0.0"], metavar="[GAIT=]F",
+                   help="the policies' state input: inside the yaw-free orientation "
+                        "quaternion's x, y, z no input std below F x the largest "
+                        "(learning.cli train --orientation-floor; not in the paper: 0); F "
+                        "for every gait, GAIT=F for one")
     p.add_argument("--n-hist", type=int, default=10,
                    help="measurement blocks in the estimator's and the end-to-end network's "
                         "history input (the paper: 10)")
@@ -282,6 +287,8 @@ class Run:
                              "--train-procs at 1")
         self._input_noise = per_gait(args.input_noise, "--input-noise", _noise, 0.0)
         self._vector_floor = per_gait(args.vector_floor, "--vector-floor", _floor, 0.0)
+        self._orientation_floor = per_gait(args.orientation_floor, "--orientation-floor",
+                                           _floor, 0.0)
         self.n_hist, self.hist_pool = int(args.n_hist), int(args.hist_pool)
         if self.n_hist < 1 or self.hist_pool < 1:
             raise ValueError(f"--n-hist and --hist-pool must be >= 1, got {args.n_hist}, "
@@ -353,6 +360,11 @@ class Run:
         policies (it floors their state input), 0 for the others."""
         return self._policy_option(self._vector_floor, network, gait)
 
+    def orientation_floor(self, network: str, gait: str) -> float:
+        """TrainConfig.orientation_floor of a network on a gait: --orientation-floor for
+        the policies, 0 for the others."""
+        return self._policy_option(self._orientation_floor, network, gait)
+
     def history(self, network: str) -> dict:
         """TrainConfig's n_hist, hist_pool, start_oversample, start_window_ms and
         phase_encoding of a network (the policies read the state: the defaults, but for
@@ -372,13 +384,16 @@ class Run:
                                  checkpoint_every=s.checkpoint_every,
                                  input_noise=self.noise(network, gait),
                                  vector_floor=self.vector_floor(network, gait),
+                                 orientation_floor=self.orientation_floor(network, gait),
                                  lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
                                  **self.history(network))
 
     def training(self, gait: str) -> dict:
         """What a gait's networks were trained with (its train marker)."""
         return dict(input_noise=self.noise("policy", gait),
-                    vector_floor=self.vector_floor("policy", gait), **self.history("estimator"),
+                    vector_floor=self.vector_floor("policy", gait),
+                    orientation_floor=self.orientation_floor("policy", gait),
+                    **self.history("estimator"),
                     lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
                     policy_phase_encoding=self.policy_phase_encoding)
 
@@ -586,6 +601,7 @@ def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
             "--seeds", str(run.seed), "--unroll", str(s.unroll),
             "--input-noise", str(run.noise(network, gait)),
             "--vector-floor", str(run.vector_floor(network, gait)),
+            "--orientation-floor", str(run.orientation_floor(network, gait)),
             "--lr-schedule", run.lr_schedule(gait), *(["--precise-bn"] if run.precise_bn else []),
             *[a for k, v in run.history(network).items()
               for a in ("--" + k.replace("_", "-"), str(v))], "--out", str(out)]

@@ -117,7 +117,7 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
     run = reproduce.Run(reproduce.parse([
         "--gaits", "trot", "jump", "bound", "--work", str(tmp_path), "--epochs", "60",
         "jump=200", "--input-noise", "trot=0.1", "1.0", "--lr-schedule", "jump=cosine",
-        "--precise-bn", "--vector-floor", "bound=0.25"]))
+        "--precise-bn", "--vector-floor", "bound=0.25", "--orientation-floor", "trot=0.25"]))
     want = {"trot": (60, 0.1, "constant"), "jump": (200, 1.0, "cosine"),
             "bound": (60, 1.0, "constant")}
     for g, (epochs, noise, sched) in want.items():
@@ -132,9 +132,13 @@ def test_epochs_noise_and_schedule_per_gait(tmp_path):
         floor = 0.25 if g == "bound" else 0.0  # the policies' only
         assert run.vector_floor("policy", g) == a.vector_floor == floor
         assert run.training(g)["vector_floor"] == floor and run.vector_floor("estimator", g) == 0
+        ofloor = 0.25 if g == "trot" else 0.0
+        assert run.orientation_floor("policy", g) == a.orientation_floor == ofloor
+        assert run.training(g)["orientation_floor"] == ofloor
+        assert run.orientation_floor("estimator", g) == 0
         a = cli.parser().parse_args(reproduce.train_args(run, g, "estimator", "pd", tmp_path,
                                                          tmp_path))
-        assert a.vector_floor == 0.0
+        assert a.vector_floor == 0.0 and a.orientation_floor == 0.0
     paper = reproduce.Run(reproduce.parse(["--input-noise", "bound=0.5"]))
     assert paper.epochs("jump") == reproduce.PAPER.epochs and paper.noise("policy", "trot") == 0
     assert paper.noise("policy", "bound") == 0.5 and paper.lr_schedule("trot") == "constant"
