@@ -114,8 +114,9 @@ class TrainConfig:
     # The same floor inside the yaw-free orientation quaternion's x, y, z (policy only):
     # on trot its pitch (y) and second-order z vary 6x and 20x less than its roll (x), so
     # an estimator's closed-loop error of a few hundredths of a degree in them reaches the
-    # policy as several stds (experiments.estimator_ablation: the true orientation lifts
-    # trot pairs from 85.7% / 95.9% to 98.0% / 100%). 0: none (the paper).
+    # policy as several stds (experiments.estimator_ablation: the true orientation in
+    # place of the estimate lifts two trot pairs from 85.7% / 98.0% to 98.0% / 100%).
+    # 0: none (the paper).
     orientation_floor: float = 0.0
 
     def __post_init__(self):
@@ -140,15 +141,12 @@ class TrainConfig:
                              f"for a policy, not a {self.network} network")
         if not self.input_noise >= 0:
             raise ValueError(f"TrainConfig.input_noise must be >= 0, got {self.input_noise}")
-        if not 0 <= self.vector_floor <= 1 or (self.vector_floor and self.network != "policy"):
-            raise ValueError(f"TrainConfig.vector_floor must be in [0, 1], and 0 for a "
-                             f"{self.network} network (it floors the state input of a "
-                             f"policy), got {self.vector_floor}")
-        if not 0 <= self.orientation_floor <= 1 or (self.orientation_floor
-                                                     and self.network != "policy"):
-            raise ValueError(f"TrainConfig.orientation_floor must be in [0, 1], and 0 for a "
-                             f"{self.network} network (it floors the state input of a "
-                             f"policy), got {self.orientation_floor}")
+        for name in ("vector_floor", "orientation_floor"):
+            v = getattr(self, name)
+            if not 0 <= v <= 1 or (v and self.network != "policy"):
+                raise ValueError(f"TrainConfig.{name} must be in [0, 1], and 0 for a "
+                                 f"{self.network} network (it floors the state input of a "
+                                 f"policy), got {v}")
         if not 0 < self.test_fraction < 1 or not self.lr > 0:
             raise ValueError(f"need 0 < test_fraction < 1 and lr > 0, got "
                              f"{self.test_fraction}, {self.lr}")
