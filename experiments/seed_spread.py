@@ -1,7 +1,8 @@
 """Closed-loop success of every seed of a training run: how much of a result is the seed.
 
     python -m experiments.seed_spread --gait trot --policy RUN --estimator RUN \\
-        [--seeds 0 1 2 3] [--label NAME] [--episodes 100] [--seconds 10] [--points FILE]
+        [--seeds 0 1 2 3] [--cross] [--label NAME] [--episodes 100] [--seconds 10] \\
+        [--points FILE]
 
 RUN directories of `learning.cli train --seeds ...` hold one network per seed (trained
 vmapped, at about the cost of one on a GPU). Seed s's policy runs on the true state and
@@ -10,8 +11,11 @@ perturbed starts as `learning.cli evaluate` (the same --seed, --episodes, --seco
 on a GPU as one batched rollout of all of them. A pair's number from one seed says
 little where another seed of the same recipe differs by ten points: this prints each
 seed, the mean, the worst and how many reach --target, and writes rows
-{gait, label, seed, input, n, success_rate, ...} plus a summary row per input
-(seed "all") to experiments/results/seed_spread.json and a plot seed_spread.png.
+{gait, label, seed, estimator_seed, input, n, success_rate, ...} plus a summary row per
+input (seed "all") to experiments/results/seed_spread.json and a plot seed_spread.png.
+--cross also runs every policy seed on every other seed's estimator (input
+"estimator_cross"): whether a weak pair is one weak network (its row or column of the
+matrix low) or the two together (only their own pair low).
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="default: every seed the policy run holds")
     p.add_argument("--label", default=None,
                    help="the recipe's name in the rows (default: the policy directory)")
+    p.add_argument("--cross", action="store_true",
+                   help="also each policy seed on every other seed's estimator")
     p.add_argument("--no-state", action="store_true",
                    help="leave out the policies on the true state")
     p.add_argument("--episodes", type=int, default=100)
@@ -46,11 +52,18 @@ def parse(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.no_state and a.estimator is None:
         p.error("--no-state leaves nothing to run without --estimator")
+    if a.cross and a.estimator is None:
+        p.error("--cross pairs the policies with the estimator run's seeds: give --estimator")
     if a.episodes < 1 or a.seconds <= 0:
         p.error(f"--episodes must be >= 1 and --seconds > 0, got {a.episodes}, {a.seconds}")
     if not 0 < a.target <= 1:
         p.error(f"--target is a success fraction in (0, 1], got {a.target}")
     return a
+
+
+def _name(seed: int, est_seed, inp: str) -> str:
+    """A controller's name in the evaluation (s0/state, s0/estimator, s0/e1/estimator)."""
+    return f"s{seed}/{inp}" if inp != "estimator_cross" else f"s{seed}/e{est_seed}/estimator"
 
 
 def run_seeds(path, role: str) -> tuple:
@@ -65,12 +78,12 @@ def run_seeds(path, role: str) -> tuple:
 
 
 def summary(rows: list[dict], target: float) -> list[dict]:
-    """Per input (state / estimator) over the seeds: mean, min, max and the count at or
-    above target."""
+    """Per input (state / estimator / estimator_cross) over its rows (the seeds; the pairs
+    for estimator_cross): mean, min, max and the count at or above target."""
     out = []
     for inp in dict.fromkeys(r["input"] for r in rows):
         s = [r["success_rate"] for r in rows if r["input"] == inp]
-        out.append(dict(rows[0], seed="all", input=inp, n_seeds=len(s),
+        out.append(dict(rows[0], seed="all", estimator_seed="all", input=inp, n_seeds=len(s),
                         success_rate=sum(s) / len(s), min_success=min(s),
                         max_success=max(s), at_target=sum(x >= target for x in s),
                         target=target, seeds=[r["seed"] for r in rows if r["input"] == inp]))
@@ -136,17 +149,22 @@ def main(argv=None) -> None:
     except ValueError as e:
         cli._fail(str(e))
     env = SoloEnv()
-    ctrls, pcfg = {}, None
+    ctrls = {}  # (policy seed, estimator seed or None, input) -> Controller
     for s in seeds:
         est = f"{args.estimator}@{s}" if args.estimator is not None else None
         got = cli.build_controllers(env, args.gait, f"{args.policy}@{s}", est,
                                     with_state=not args.no_state)
-        ctrls |= {(s, inp): c for inp, c in got.items()}
+        ctrls |= {(s, s if inp == "estimator" else None, inp): c for inp, c in got.items()}
+        for e in (seeds if args.cross else ()):
+            if e != s:
+                got = cli.build_controllers(env, args.gait, f"{args.policy}@{s}",
+                                            f"{args.estimator}@{e}", with_state=False)
+                ctrls[(s, e, "estimator_cross")] = got["estimator"]
     _, pcfg = cli.load_network(f"{args.policy}@{seeds[0]}", "policy")
     points = (cli.nominal_points(env, args.gait, args.points) if args.points else None)
     t0 = time.time()
     try:
-        res = E.evaluate(env, {f"s{s}/{inp}": c for (s, inp), c in ctrls.items()}, cfg,
+        res = E.evaluate(env, {_name(*k): c for k, c in ctrls.items()}, cfg,
                          points=points, with_expert=False)
     except ValueError as e:
         cli._fail(str(e))
@@ -162,25 +180,36 @@ def main(argv=None) -> None:
                 orientation_floor=pcfg.orientation_floor, lr_schedule=pcfg.lr_schedule,
                 precise_bn=pcfg.precise_bn)
     rows = []
-    for (s, inp) in ctrls:
-        r = res[f"s{s}/{inp}"]
-        rows.append(dict(base, seed=s, input=inp, n=r["n"], success_rate=r["success_rate"],
+    for k in ctrls:
+        r = res[_name(*k)]
+        rows.append(dict(base, seed=k[0], estimator_seed=k[1], input=k[2], n=r["n"],
+                         success_rate=r["success_rate"],
                          fall_time_s=r["fall_time_s"], velocity_error=r["velocity_error"]))
     summ = summary(rows, args.target)
-    print(f"{args.gait} {label}: {len(seeds)} seeds x {len(ctrls) // len(seeds)} inputs x "
+    print(f"{args.gait} {label}: {len(ctrls)} controllers ({len(seeds)} seeds) x "
           f"{cfg.episodes} episodes x {cfg.seconds} s in {wall:.0f} s on "
           f"{jax.devices()[0].device_kind}")
-    print(f"{'seed':>6} " + " ".join(f"{inp:>10}" for inp in dict.fromkeys(
-        inp for _, inp in ctrls)))
+    own = [r for r in rows if r["input"] != "estimator_cross"]
+    print(f"{'seed':>6} " + " ".join(f"{inp:>15}" for inp in dict.fromkeys(
+        r["input"] for r in own)))
     for s in seeds:
-        print(f"{s:>6} " + " ".join(f"{r['success_rate']:>10.1%}" for r in rows
+        print(f"{s:>6} " + " ".join(f"{r['success_rate']:>15.1%}" for r in own
                                      if r["seed"] == s))
+    print(f"{'':>6} " + " ".join(f"{r['input']:>15}" for r in summ))
     for key, name in (("success_rate", "mean"), ("min_success", "worst")):
-        print(f"{name:>6} " + " ".join(f"{r[key]:>10.1%}" for r in summ))
+        print(f"{name:>6} " + " ".join(f"{r[key]:>15.1%}" for r in summ))
     print(f"{'>=' + format(args.target, '.0%'):>6} " + " ".join(
-        f"{str(r['at_target']) + '/' + str(r['n_seeds']):>10}" for r in summ))
+        f"{str(r['at_target']) + '/' + str(r['n_seeds']):>15}" for r in summ))
+    if args.cross:
+        rate = {(r["seed"], r["estimator_seed"]): r["success_rate"] for r in rows
+                if r["estimator_seed"] is not None}
+        print("policy seed (rows) x estimator seed (columns), with the estimator:")
+        print(f"{'':>6} " + " ".join(f"{e:>7}" for e in seeds))
+        for s in seeds:
+            print(f"{s:>6} " + " ".join(f"{rate[(s, e)]:>7.1%}" for e in seeds))
     if not args.no_write:
-        path = cli.merge_rows("seed_spread", rows + summ, ("gait", "label", "seed", "input"),
+        path = cli.merge_rows("seed_spread", rows + summ,
+                              ("gait", "label", "seed", "estimator_seed", "input"),
                               args.results_dir)
         dev = base["device"]
         import json

@@ -31,6 +31,11 @@ def test_parse_refuses_what_cannot_run(capsys):
     with pytest.raises(SystemExit):
         S.parse(["--policy", "p", "--target", "95"])
     assert "success fraction" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        S.parse(["--policy", "p", "--cross"])
+    assert "--cross pairs the policies with the estimator" in capsys.readouterr().err
+    assert S._name(1, 1, "estimator") == "s1/estimator" and S._name(1, None, "state") == \
+        "s1/state" and S._name(1, 3, "estimator_cross") == "s1/e3/estimator"
     a = S.parse(["--policy", "p", "--estimator", "e", "--seeds", "0", "2"])
     assert a.seeds == [0, 2] and a.episodes == 100 and a.seconds == 10.0
 
