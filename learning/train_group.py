@@ -8,9 +8,10 @@ members are networks of one kind (policies, estimators or end-to-end networks) w
 same architecture and training schedule; each has its own data (one gait's dataset, say,
 or the same dataset as another member) and may differ from the others in what only
 shapes its data or its loss (MEMBER_FIELDS: the action space, the input noise, the
-learning-rate schedule, the input floor, the start oversampling). So the torque,
-structured and PD policies of three gaits train as one group of nine, and the three
-gaits' estimators as one of three.
+learning-rate schedule, the input floor, the start oversampling, the seed: its initial
+weights, its minibatch order and its noise). So the torque, structured and PD policies of
+three gaits train as one group of nine, the three gaits' estimators as one of three, and
+several seeds of each as one group too.
 
 train_all takes networks of every kind as one jitted step. The end-to-end network is
 the estimator's layers (history -> a 43-wide latent) and then the policy's ([latent,
@@ -53,7 +54,7 @@ from learning import train as T
 # compiled network or the schedule of epochs
 MEMBER_FIELDS = ("action_space", "input_noise", "lr_schedule", "vector_floor",
                  "orientation_floor", "start_oversample", "start_window_ms",
-                 "start_restarts")
+                 "start_restarts", "seed")
 
 
 def _check(configs, shared_data: bool) -> None:
@@ -235,15 +236,16 @@ def _pad_cols(a, width: int):
     return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])
 
 
-def _epoch_batches(seed: int, epoch: int, counts, b: int):
-    """Each member's epoch_batches for its own sample count (drawn once per distinct
-    count: the members of one dataset share them), padded with invalid steps to the
-    longest: (batches (M, nb, b), keys (M, nb, 2), valid (M, nb))."""
+def _epoch_batches(seeds, epoch: int, counts, b: int):
+    """Each member's epoch_batches for its own seed and sample count (drawn once per
+    distinct pair: the members of one dataset and seed share them), padded with invalid
+    steps to the longest: (batches (M, nb, b), keys (M, nb, 2), valid (M, nb))."""
     nb = max(n // b for n in counts)
-    drawn = {n: _batches_fn(int(n), b)(seed, epoch) for n in set(counts)}
+    pairs = list(zip(seeds, counts))
+    drawn = {(sd, n): _batches_fn(int(n), b)(jnp.uint32(sd), epoch) for sd, n in set(pairs)}
     valid = jnp.stack([jnp.arange(nb) < n // b for n in counts])
-    return (jnp.stack([_pad_rows(drawn[n][0], nb) for n in counts]),
-            jnp.stack([_pad_rows(drawn[n][1], nb) for n in counts]), valid)
+    return (jnp.stack([_pad_rows(drawn[k][0], nb) for k in pairs]),
+            jnp.stack([_pad_rows(drawn[k][1], nb) for k in pairs]), valid)
 
 
 def _test_chunks(data, width: int):
@@ -284,8 +286,9 @@ def train_group(configs, arrays, out_dirs=None, stop_after: int | None = None,
                 log_every: int = 10, verbose: bool = True, groups=None,
                 names=None) -> list[T.TrainResult]:
     """Train the networks of `configs` (one kind, differing only in MEMBER_FIELDS; one
-    seed each, config.seed, the same for all) together. arrays: one schema dataset dict
-    that every member trains on, or one per member (e.g. a gait's dataset each); groups:
+    seed each, config.seed: one network of two seeds is two members) together. arrays:
+    one schema dataset dict that every member trains on, or one per member (e.g. a
+    gait's dataset each); groups:
     as train_many's, one value for all or, with arrays a list, one per member. out_dirs:
     one run directory per member (checkpoints, as learning.train.train_many writes them);
     existing ones are resumed from their latest common epoch. stop_after, log_every,
@@ -298,7 +301,7 @@ def train_group(configs, arrays, out_dirs=None, stop_after: int | None = None,
 
 # TrainConfig fields that every member of train_all shares (the compiled step and the
 # schedule of epochs); the history networks share their inputs' too
-SHARED_FIELDS = ("batch_size", "epochs", "lr", "seed", "unroll", "checkpoint_every",
+SHARED_FIELDS = ("batch_size", "epochs", "lr", "unroll", "checkpoint_every",
                  "policy_hidden", "estimator_hidden", "state_version")
 HISTORY_FIELDS = ("n_hist", "hist_pool", "phase_encoding")
 
@@ -353,15 +356,15 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
             raise ValueError(f"{len(out_dirs)} out_dirs for {m_count} configurations")
         if len({Path(d).resolve() for d in out_dirs}) != m_count:
             raise ValueError(f"train_group: two members share a run directory: {out_dirs}")
-    seed, cfg0 = configs[0].seed, configs[0]
-    seeds_arr = jnp.asarray([seed], jnp.uint32)
+    cfg0 = configs[0]
+    seeds = [int(c.seed) for c in configs]
     # the members by role: estimators E, policies P, end-to-end networks X; the loss and
     # learning-rate order of the compiled step is E + P + X, the fronts E + X, the backs P + X
     E = [m for m, c in enumerate(configs) if c.network == "estimator"]
     P = [m for m, c in enumerate(configs) if c.network == "policy"]
     X = [m for m, c in enumerate(configs) if c.network == "end_to_end"]
     order = E + P + X
-    runs = [T._open_run(d, c, (seed,)) if d is not None else None
+    runs = [T._open_run(d, c, (c.seed,)) if d is not None else None
             for c, d in zip(configs, out_dirs or [None] * m_count)]
     start = _resume_step(runs)
     prepared = [T.prepare(c, a, r.norms if r else None, g)
@@ -394,7 +397,8 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
     noise = jnp.asarray([c.input_noise for c in configs], jnp.float32)
     states, curves = [], []
     for c, r in zip(configs, runs):
-        s = T._compiled(T._static(c))[0](seeds_arr)  # learning.train's initial weights
+        # learning.train's initial weights for the member's seed
+        s = T._compiled(T._static(c))[0](jnp.asarray([c.seed], jnp.uint32))
         cv = {"epoch": [], "train_loss": [], "test_loss": [], "epoch_s": []}
         if r is not None:
             s, cv = T._restore(r, s)
@@ -419,7 +423,7 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
     if out_dirs is not None:
         for c, d, (_, in_n, out_n, _, _) in zip(configs, out_dirs, prepared):
             Path(d).mkdir(parents=True, exist_ok=True)
-            T._write_json(Path(d) / "config.json", {"config": c.to_json(), "seeds": [seed],
+            T._write_json(Path(d) / "config.json", {"config": c.to_json(), "seeds": [c.seed],
                                                     "group": labels})
             T._write_json(Path(d) / "normalizers.json", {"in": in_n.to_json(),
                                                          "out": out_n.to_json()})
@@ -458,7 +462,7 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
         t_e = time.perf_counter()
         scale = jnp.asarray([T.lr_scale(configs[m].lr_schedule, e, configs[m].epochs)
                              for m in order], jnp.float32)
-        batches, keys, valid = _epoch_batches(seeds_arr[0], e, counts, cfg0.batch_size)
+        batches, keys, valid = _epoch_batches(seeds, e, counts, cfg0.batch_size)
         # (nb, members, ...): the scan's leading axis
         sw = lambda a, i: jnp.swapaxes(a[i], 0, 1)  # noqa: E731
         inp = (sw(batches, idx_f), sw(keys, idx_f), sw(valid, idx_f), sw(batches, idx_p),
@@ -496,7 +500,7 @@ def _train(configs, arrays, out_dirs, stop_after, log_every, verbose, groups, na
             stats = _precise(c, s, data[m], curves[m], end)
         elif c.precise_bn and end == c.epochs and out_dirs is not None:
             stats = T._load_precise(Path(out_dirs[m]), end, stats) or stats
-        results.append(T.TrainResult(c, (seed,), {"params": s.params, "batch_stats": stats},
+        results.append(T.TrainResult(c, (c.seed,), {"params": s.params, "batch_stats": stats},
                                      in_n, out_n, curves[m], end))
     return results
 

@@ -50,6 +50,26 @@ def test_group_takes_the_updates_of_one_at_a_time(data, configs):
                                    rtol=1e-6)
 
 
+def test_members_of_other_seeds_take_that_seeds_updates(data, configs, tmp_path):
+    """Seeds are a member field: a group of one network under three seeds is
+    train_many's run of each seed (initial weights, minibatch order, noise)."""
+    cfgs = [replace(configs[2], epochs=1, seed=s) for s in (0, 3, 7)]
+    dirs = [tmp_path / f"s{c.seed}" for c in cfgs]
+    group = train_group(cfgs, data, dirs, verbose=False)
+    many = T.train_many(cfgs[0], data, (0, 3, 7), verbose=False)
+    for i, (c, g) in enumerate(zip(cfgs, group)):
+        assert g.seeds == (c.seed,) and T.read_run(dirs[i]).seeds == (c.seed,)
+        one = jax.tree.map(lambda a, i=i: a[i:i + 1], many.variables)
+        for name, d in _leaf_diffs(g.variables, one).items():
+            assert d < (c.lr if name == "['params']['out']['bias']" else 1e-6), (c.seed, name, d)
+        np.testing.assert_allclose(g.curves["test_loss"], np.asarray(many.curves["test_loss"])
+                                   [:, i:i + 1], rtol=1e-4)
+    # the seeds differ: different networks
+    assert max(_leaf_diffs(group[0].variables, group[1].variables).values()) > 1e-3
+    with pytest.raises(ValueError, match="same configuration and the same data"):
+        train_group([cfgs[0], cfgs[0]], data, verbose=False)
+
+
 def test_group_checkpoints_resume_and_load(data, configs, tmp_path):
     dirs = [tmp_path / s for s in SPACES]
     train_group(configs, data, dirs, stop_after=1, verbose=False)
