@@ -93,6 +93,8 @@ def summary(rows: list[dict], target: float) -> list[dict]:
 
 
 def plot(rows: list[dict], path, target: float) -> None:
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -102,7 +104,7 @@ def plot(rows: list[dict], path, target: float) -> None:
     per = [r for r in rows if r["seed"] != "all"]
     groups = list(dict.fromkeys((r["gait"], r["label"]) for r in per))
     inputs = list(dict.fromkeys(r["input"] for r in per))
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.8 * len(groups) * len(inputs)), 3.6))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(groups) * len(inputs)), 4.0))
     x = 0
     ticks = []
     for g in groups:
@@ -113,7 +115,7 @@ def plot(rows: list[dict], path, target: float) -> None:
                 continue
             ax.scatter(np.full(len(s), x) + np.linspace(-0.15, 0.15, len(s)), s, s=22)
             ax.plot([x - 0.3, x + 0.3], [np.mean(s)] * 2, color="k", lw=1.5)
-            ticks.append((x, f"{g[0]} {g[1]}\n{inp}"))
+            ticks.append((x, f"{g[0]}\n{textwrap.fill(g[1], 16)}\n{inp}"))
             x += 1
         x += 0.5
     ax.axhline(100 * target, color="tab:red", ls="--", lw=1, label=f"{target:.0%}")
