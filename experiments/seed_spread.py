@@ -21,6 +21,7 @@ matrix low) or the two together (only their own pair low).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -134,6 +135,7 @@ def main(argv=None) -> None:
     from experiments import results_io
     from learning import cli
     from learning import evaluate as E
+    from learning.controllers import make_controller
     from mjx_solo.env import SoloEnv
 
     have = run_seeds(args.policy, "policy")
@@ -151,18 +153,25 @@ def main(argv=None) -> None:
     except ValueError as e:
         cli._fail(str(e))
     env = SoloEnv()
+    # each seed's networks loaded once; every pairing of them is a controller
+    pols = {s: cli.load_network(f"{args.policy}@{s}", "policy") for s in seeds}
+    ests = ({s: cli.load_network(f"{args.estimator}@{s}", "estimator")[0] for s in seeds}
+            if args.estimator is not None else {})
+    pcfg = pols[seeds[0]][1]
     ctrls = {}  # (policy seed, estimator seed or None, input) -> Controller
-    for s in seeds:
-        est = f"{args.estimator}@{s}" if args.estimator is not None else None
-        got = cli.build_controllers(env, args.gait, f"{args.policy}@{s}", est,
-                                    with_state=not args.no_state)
-        ctrls |= {(s, s if inp == "estimator" else None, inp): c for inp, c in got.items()}
-        for e in (seeds if args.cross else ()):
-            if e != s:
-                got = cli.build_controllers(env, args.gait, f"{args.policy}@{s}",
-                                            f"{args.estimator}@{e}", with_state=False)
-                ctrls[(s, e, "estimator_cross")] = got["estimator"]
-    _, pcfg = cli.load_network(f"{args.policy}@{seeds[0]}", "policy")
+    try:
+        for s in seeds:
+            pol = pols[s][0]
+            if not args.no_state:
+                ctrls[(s, None, "state")] = make_controller(env, args.gait, "state",
+                                                            pcfg.action_space, policy=pol)
+            partners = [s] + [e for e in ests if e != s and args.cross] if ests else []
+            for e in partners:
+                ctrls[(s, e, "estimator" if e == s else "estimator_cross")] = make_controller(
+                    env, args.gait, "estimator", pcfg.action_space, policy=pol,
+                    estimator=ests[e])
+    except ValueError as e:
+        cli._fail(str(e))
     points = (cli.nominal_points(env, args.gait, args.points) if args.points else None)
     t0 = time.time()
     try:
@@ -214,8 +223,6 @@ def main(argv=None) -> None:
                               ("gait", "label", "seed", "estimator_seed", "input"),
                               args.results_dir)
         dev = base["device"]
-        import json
-
         plot([r for r in json.loads(path.read_text())["rows"] if r.get("device") == dev],
              path.with_suffix(".png"), args.target)
         print("wrote", path)
