@@ -63,10 +63,12 @@ def fig2_velocity(work: Path, gaits, out: Path) -> Path | None:
 
 
 def fig3_test_loss(work: Path, gaits, out: Path) -> Path | None:
+    from experiments.reproduce import chosen_path
+
     curves = {}
     for g in gaits:
-        for s in SPACES:
-            p = work / g / "nets" / f"policy_{s}" / "curves.json"
+        for s in SPACES:  # the networks the evaluation ran (reproduce --seeds: the chosen)
+            p = chosen_path(work / g, f"policy_{s}") / "curves.json"
             if p.exists():
                 curves[(g, s)] = json.loads(p.read_text())
     if not curves:

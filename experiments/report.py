@@ -141,6 +141,7 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
             f"Stable: at least {STABLE:.0%} of the episodes succeed; fails: below "
             f"{FAILING:.0%}. Episodes of {ev[0]['seconds'] if ev else '?'} s from "
             "contact-consistent perturbed starts (the collection's scales).", "", table, ""]
+    out += selection_section(_rows(results, "seed_selection"), ev, gaits)
     vel = [r for r in ev if r.get("velocity_error") is not None]
     if vel:
         out += ["## Velocity tracking (successful episodes, second half)", "",
@@ -244,6 +245,38 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     path = results / "REPORT.md"
     path.write_text("\n".join(out))
     return path
+
+
+def selection_section(rows: list[dict], ev: list[dict], gaits) -> list[str]:
+    """Beyond the paper (reproduce --seeds K): every candidate's validation success, the
+    chosen seed's, and the chosen controller's success on the evaluation's own starts."""
+    rows = [r for r in rows if r["gait"] in gaits]
+    if not rows:
+        return []
+    test = {(r["gait"], r["action_space"], r["input"]): r["success_rate"] for r in ev}
+    out = ["## Seed selection (beyond the paper)", "",
+           "Each network trained with several seeds; the select stage ran every candidate "
+           "(each policy seed on the true state, every PD policy seed with every estimator "
+           "seed, each end-to-end seed) from validation starts drawn apart from the "
+           f"evaluation's (perturbation seed {rows[0]['episodes_seed']}), and the evaluation "
+           "above uses the chosen ones. The spread is what one seed would be a draw from.", "",
+           "| gait | network | input | candidates | validation: worst / mean / best | chosen "
+           "| chosen: validation | chosen: evaluation |", "|---|---|---|---|---|---|---|---|"]
+    for g in gaits:
+        keys = dict.fromkeys((r["network"], r["input"]) for r in rows if r["gait"] == g)
+        for net, inp in keys:
+            rs = [r for r in rows if (r["gait"], r["network"], r["input"]) == (g, net, inp)]
+            s = [r["success_rate"] for r in rs]
+            ch = next((r for r in rs if r.get("chosen")), None)
+            space = "pd" if net == "end_to_end" else net.removeprefix("policy_")
+            name = "-" if ch is None else f"seed {ch['seed']}" + (
+                "" if ch["estimator_seed"] is None else f", estimator seed {ch['estimator_seed']}")
+            t = test.get((g, space, inp))
+            out.append(f"| {g} | {net} | {inp} | {len(rs)} | {pct(min(s))} / "
+                       f"{pct(sum(s) / len(s))} / {pct(max(s))} | {name} | "
+                       f"{'-' if ch is None else pct(ch['success_rate'])} | "
+                       f"{'-' if t is None else pct(t)} |")
+    return out + [""]
 
 
 def dagger_section(rows: list[dict], gaits) -> list[str]:

@@ -13,7 +13,16 @@ Stages, in order, each over every gait before the next (each resumable; a finish
 stage is kept and skipped; --group-gaits trains the networks of all gaits together):
   collect   expert data from perturbed starts (learning.collect) -> WORK/GAIT/data
   train     the five networks of the paper (torque, structured and PD policies on the
-            state, the estimator, the end-to-end PD network) -> WORK/GAIT/nets/NAME
+            state, the estimator, the end-to-end PD network) -> WORK/GAIT/nets/NAME;
+            with --seeds K, K seeds of each (--seed, --seed + 1, ...; the others in
+            WORK/GAIT/nets/seedS/NAME), trained vmapped with --group-policies/--group-gaits
+  select    beyond the paper, with --seeds K > 1: the seed of each network that closed-
+            loop validation rollouts pick, from starts drawn apart from the evaluation's
+            (another seed of the perturbations): each policy seed on the true state, every
+            PD policy seed with every estimator seed (the deployed pair is chosen
+            together), each end-to-end seed; the later stages use the chosen ones, and
+            RESULTS/seed_selection.json holds every candidate's validation success (the
+            spread a single seed would be a draw from). With one seed: nothing to choose
   evaluate  closed-loop success of the expert, of every policy on the ground-truth
             state and on the estimator's state, and of the end-to-end network, from
             the same perturbed starts; velocity tracking traces for Fig. 2
@@ -26,7 +35,7 @@ stage is kept and skipped; --group-gaits trains the networks of all gaits togeth
 and then, over all gaits: figures (Fig. 2, 3, 4 as PNG) and the report (REPORT.md).
 A stage's marker WORK/GAIT/STAGE.json holds its rows and wall time; results go to
 RESULTS/{eval_success, eval_episodes, push_recovery, timing, train_time,
-pipeline_stages}.json by the project's convention. RESULTS is experiments/results at
+pipeline_stages, seed_selection}.json by the project's convention. RESULTS is experiments/results at
 paper scale and experiments/output/quick/results with --quick (the committed
 paper-scale results are not overwritten by a quick run).
 """
@@ -44,7 +53,7 @@ from pathlib import Path
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 ROOT = Path(__file__).resolve().parent
-STAGES = ("collect", "train", "evaluate", "push", "timing", "dagger")
+STAGES = ("collect", "train", "select", "evaluate", "push", "timing", "dagger")
 # (run name, network, action space): the paper's five networks for one gait
 NETWORKS = (("policy_torque", "policy", "torque"), ("policy_structured", "policy", "structured"),
             ("policy_pd", "policy", "pd"), ("estimator", "estimator", "pd"),
@@ -56,7 +65,7 @@ TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=
                       phase_encoding="linear", vector_floor=0.0, orientation_floor=0.0)
 # what a train marker records beyond TrainConfig's fields, with the value of a marker
 # from before it existed
-MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear")
+MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear", seeds=1)
 # the options of the networks that read the measurements (the policies keep the defaults,
 # but for the phase encoding: --policy-phase-encoding)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
@@ -174,6 +183,15 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--redo", nargs="*", default=[], choices=STAGES,
                    help="rerun these stages even if their markers exist")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="train K seeds of every network (--seed, --seed + 1, ...) and deploy "
+                        "the one of each that the select stage's validation rollouts pick "
+                        "(from starts apart from the evaluation's; not in the paper: 1). On "
+                        "a GPU with --group-policies or --group-gaits the seeds train as one "
+                        "vmapped group, at little more time than one")
+    p.add_argument("--select-episodes", type=int, default=None,
+                   help="validation episodes per candidate in the select stage (default: "
+                        "the evaluation's episodes)")
     p.add_argument("--epochs", nargs="+", default=None, metavar="[GAIT=]N",
                    help="override the training epochs: N for every gait, GAIT=N for one")
     p.add_argument("--train-procs", type=int, default=1,
@@ -273,9 +291,21 @@ class Run:
                                         else ROOT / "results")
         self.redo = set(args.redo)
         self.seed = args.seed
+        n_seeds = int(getattr(args, "seeds", 1))
+        if n_seeds < 1 or self.seed < 0:
+            raise ValueError(f"--seeds must be >= 1 and --seed >= 0, got {n_seeds}, "
+                             f"{self.seed}")
+        self.seeds = tuple(range(self.seed, self.seed + n_seeds))
+        self.select_episodes = getattr(args, "select_episodes", None) or \
+            self.scale.eval_episodes
+        if self.select_episodes < 1:
+            raise ValueError(f"--select-episodes must be >= 1, got {self.select_episodes}")
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
+        if self.train_procs > 1 and n_seeds > 1:
+            raise ValueError("--seeds trains each network's seeds as one vmapped group in "
+                             "this process: leave --train-procs at 1")
         self.gait_procs = int(getattr(args, "gait_procs", 1))
         if self.gait_procs < 1:
             raise ValueError(f"--gait-procs must be >= 1, got {self.gait_procs}")
@@ -328,6 +358,30 @@ class Run:
 
     def marker(self, gait: str, stage: str) -> Path:
         return self.gait_dir(gait) / f"{stage}.json"
+
+    def net_dir(self, gait: str, name: str, seed: int | None = None) -> Path:
+        """A network's run directory: WORK/GAIT/nets/NAME for --seed, nets/seedS/NAME for
+        the other seeds of --seeds."""
+        return net_path(self.gait_dir(gait), name, self.seed if seed is None else seed,
+                        self.seed)
+
+    def chosen(self, gait: str) -> dict:
+        """{network name: seed} the later stages use: --seed's networks with one seed,
+        else the select stage's choice (SystemExit saying what to run if it has not)."""
+        if len(self.seeds) == 1:
+            return {name: self.seed for name, _, _ in NETWORKS}
+        try:
+            m = json.loads(self.marker(gait, "select").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            m = {}
+        if m.get("seeds") != list(self.seeds):
+            raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds)} seeds of each network "
+                             f"and none chosen for them yet: run the select stage first "
+                             f"(--stages select ...)")
+        return {k: int(v) for k, v in m["chosen"].items()}
+
+    def chosen_dir(self, gait: str, name: str) -> Path:
+        return self.net_dir(gait, name, self.chosen(gait)[name])
 
     def done(self, gait: str, stage: str) -> dict | None:
         m = self.marker(gait, stage)
@@ -395,7 +449,7 @@ class Run:
                     orientation_floor=self.orientation_floor("policy", gait),
                     **self.history("estimator"),
                     lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
-                    policy_phase_encoding=self.policy_phase_encoding)
+                    policy_phase_encoding=self.policy_phase_encoding, seeds=len(self.seeds))
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -404,6 +458,22 @@ class Run:
         tmp.write_text(json.dumps(info, indent=1))
         os.replace(tmp, m)
         return info
+
+
+def net_path(gait_dir: Path, name: str, seed: int, first_seed: int) -> Path:
+    """GAIT_DIR/nets/NAME for the first seed of --seeds, GAIT_DIR/nets/seedS/NAME else."""
+    nets = Path(gait_dir) / "nets"
+    return nets / name if int(seed) == int(first_seed) else nets / f"seed{int(seed)}" / name
+
+
+def chosen_path(gait_dir: Path, name: str) -> Path:
+    """The run directory of the network the select marker in gait_dir chose (the first
+    seed's where there is no marker: one seed, or a run from before the stage)."""
+    try:
+        m = json.loads((Path(gait_dir) / "select.json").read_text())
+        return net_path(gait_dir, name, m["chosen"][name], m["seeds"][0])
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, IndexError):
+        return Path(gait_dir) / "nets" / name
 
 
 def log(msg: str) -> None:
@@ -472,22 +542,29 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
     if run.train_procs > 1:
         _train_in_processes(run, gait, data_dir, nets)
 
-    def config(network, space):
-        return run.train_config(gait, network, space)
+    def config(network, space, seed):
+        return replace(run.train_config(gait, network, space), seed=seed)
+
+    def group(names, network, what):
+        """These networks, every seed of each, as one vmapped group (learning.train_group;
+        the loop below then finds them trained)."""
+        from learning.train_group import train_group
+
+        log(f"{gait}: train {what} as one group ({epochs} epochs, batch {s.batch_size})")
+        train_group([config(network, sp, sd) for _, sp in names for sd in run.seeds], arrays,
+                    [run.net_dir(gait, n, sd) for n, _ in names for sd in run.seeds],
+                    log_every=max(1, epochs // 10))
 
     grouped = [(name, space) for name, network, space in NETWORKS
                if network == "policy"] if run.group_policies else []
+    seeds = f" x {len(run.seeds)} seeds" if len(run.seeds) > 1 else ""
     if grouped and not _trained(run, [(gait, n, "policy", sp) for n, sp in grouped]):
-        # the loop below then finds them trained
-        from learning.train_group import train_group
-
-        log(f"{gait}: train {', '.join(n for n, _ in grouped)} as one group ({epochs} "
-            f"epochs, batch {s.batch_size})")
-        train_group([config("policy", sp) for _, sp in grouped], arrays,
-                    [nets / n for n, _ in grouped], log_every=max(1, epochs // 10))
+        group(grouped, "policy", ", ".join(n for n, _ in grouped) + seeds)
     out, times = {}, []
     for name, network, space in NETWORKS:
-        cfg = config(network, space)
+        if len(run.seeds) > 1 and not _trained(run, [(gait, name, network, space)]):
+            group([(name, space)], network, name + seeds)
+        cfg = config(network, space, run.seed)
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
         res = train.train_many(cfg, arrays, (run.seed,), nets / name,
@@ -516,12 +593,17 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
 
 
 def _trained(run: Run, members) -> bool:
-    """Whether every (gait, run name, network, space) of members holds its last epoch."""
+    """Whether every seed of every (gait, run name, network, space) of members holds its
+    last epoch."""
+    return all(_trained_seed(run, g, name, sd) for g, name, _, _ in members for sd in run.seeds)
+
+
+def _trained_seed(run: Run, gait: str, name: str, seed: int) -> bool:
     from learning import train
 
-    return all((run.gait_dir(g) / "nets" / name / "config.json").exists()
-               and max(train.saved_epochs(run.gait_dir(g) / "nets" / name), default=0)
-               >= run.epochs(g) for g, name, _, _ in members)
+    d = run.net_dir(gait, name, seed)
+    return (d / "config.json").exists() and max(train.saved_epochs(d), default=0) >= run.epochs(
+        gait)
 
 
 def train_gaits_together(run: Run, gaits) -> None:
@@ -533,8 +615,9 @@ def train_gaits_together(run: Run, gaits) -> None:
     from learning import store
     from learning.train_group import train_all
 
-    members = [(g, name, network, space) for g in gaits for name, network, space in NETWORKS
-               if not _trained(run, [(g, name, network, space)])]
+    members = [(g, name, network, space, sd) for g in gaits
+               for name, network, space in NETWORKS for sd in run.seeds
+               if not _trained_seed(run, g, name, sd)]
     if not members:
         return
     arrays = {g: store.load(run.gait_dir(g) / "data") for g in dict.fromkeys(
@@ -542,10 +625,12 @@ def train_gaits_together(run: Run, gaits) -> None:
     epochs = run.epochs(gaits[0])
     log(f"{', '.join(gaits)}: train {len(members)} networks as one jitted step ({epochs} "
         f"epochs, batch {run.scale.batch_size})")
-    train_all([run.train_config(g, n, sp) for g, _, n, sp in members],
-              [arrays[g] for g, _, _, _ in members],
-              [run.gait_dir(g) / "nets" / name for g, name, _, _ in members],
-              log_every=max(1, epochs // 10), names=[f"{g}/{name}" for g, name, _, _ in members])
+    train_all([replace(run.train_config(g, n, sp), seed=sd) for g, _, n, sp, sd in members],
+              [arrays[m[0]] for m in members],
+              [run.net_dir(g, name, sd) for g, name, _, _, sd in members],
+              log_every=max(1, epochs // 10),
+              names=[f"{g}/{name}" + (f"@{sd}" if sd != run.seed else "")
+                     for g, name, _, _, sd in members])
 
 
 def stage_dagger(run: Run, gait: str) -> dict:
@@ -561,8 +646,8 @@ def stage_dagger(run: Run, gait: str) -> dict:
         pts = _points(run, SoloEnv(), gait)  # round 0 is its PD + estimator row
         cli.save_points(out / "points.npz", gait, pts)
     t0 = time.perf_counter()
-    rows = dagger.run(gait, g / "data", g / "nets" / "policy_pd", out,
-                      estimator=g / "nets" / "estimator", rounds=s.dagger_rounds,
+    rows = dagger.run(gait, g / "data", run.chosen_dir(gait, "policy_pd"), out,
+                      estimator=run.chosen_dir(gait, "estimator"), rounds=s.dagger_rounds,
                       rollouts=s.dagger_rollouts, beta=s.dagger_beta,
                       epochs=s.dagger_epochs, batch=s.dagger_batch,
                       episodes=s.eval_episodes, seconds=s.eval_seconds,
@@ -608,11 +693,12 @@ def train_args(run: Run, gait: str, network: str, space: str, data_dir: Path,
 
 
 def _controllers(run: Run, env, gait: str) -> dict:
-    """{(action_space, input): Controller} of the trained networks."""
+    """{(action_space, input): Controller} of the trained networks (with --seeds, the
+    select stage's choice of each)."""
     from learning import train
     from learning.controllers import make_controller
 
-    nets = {name: train.load(run.gait_dir(gait) / "nets" / name).predictor(0)
+    nets = {name: train.load(run.chosen_dir(gait, name)).predictor(0)
             for name, _, _ in NETWORKS}
     out = {}
     for space in ("torque", "structured", "pd"):
@@ -648,6 +734,26 @@ def _eval_config(run: Run, gait: str):
     return EvalConfig(gait=gait, episodes=s.eval_episodes, seconds=s.eval_seconds).resolved()
 
 
+def _seed_fields(run: Run, gait: str, space: str, inp: str) -> dict:
+    """An evaluation row's seeds: its networks' (policy_seed, and estimator_seed with the
+    estimator) and, with --seeds K > 1, K and the chosen controller's validation success
+    (the select stage's, from other starts)."""
+    chosen = run.chosen(gait)
+    pol = "end_to_end" if inp == "end_to_end" else f"policy_{space}"
+    out = dict(policy_seed=chosen[pol])
+    if inp == "estimator":
+        out["estimator_seed"] = chosen["estimator"]
+    if len(run.seeds) > 1:
+        sel = json.loads(run.marker(gait, "select").read_text())
+        est = chosen["estimator"] if inp == "estimator" else None
+        # validated: each policy on the state, the PD policy with the estimators
+        val = [r["success_rate"] for r in sel["rows"] if r["network"] == pol
+               and r["seed"] == chosen[pol] and r["estimator_seed"] == est]
+        out.update(n_seeds=len(run.seeds),
+                   validation_success_rate=val[0] if val else None)
+    return out
+
+
 def stage_evaluate(run: Run, gait: str) -> dict:
     import numpy as np
 
@@ -669,7 +775,8 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
                   train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy",
                                               gait),
-                  **res[f"{a}/{i}"], **history_fields(c)) for (a, i), c in ctrls.items()]
+                  **res[f"{a}/{i}"], **history_fields(c), **_seed_fields(run, gait, a, i))
+             for (a, i), c in ctrls.items()]
     # one row per valid start and controller (eval_episodes.json): compare start by start
     names = {"expert": ("nmpc", "expert")} | {f"{a}/{i}": (a, i) for a, i in ctrls}
     episodes = [dict(gait=gait, action_space=names[n][0], input=names[n][1], device=dev,
@@ -692,6 +799,90 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     videos = _videos(run, env, gait, res)
     return dict(seconds=time.perf_counter() - t0, rows=rows, episodes=episodes, videos=videos,
                 mixed=mixed)
+
+
+# the select stage's validation starts: the evaluation's perturbation seed + this (the
+# same nominal points, other draws of the contact-consistent perturbations and the noise)
+VALIDATION_SEED_OFFSET = 1
+
+
+def _candidate(network: str, seed: int, estimator_seed: int | None = None) -> str:
+    """A select-stage controller's name: policy_pd@1, policy_pd@1+estimator@0."""
+    return f"{network}@{seed}" + ("" if estimator_seed is None else f"+estimator@{estimator_seed}")
+
+
+def choose(rows: list[dict], seeds) -> dict:
+    """{network name: seed} from the select stage's validation rows (network, seed,
+    estimator_seed, success_rate): each policy's and the end-to-end network's seed by its
+    own success, and the PD policy with the estimator as the pair that succeeds most (the
+    deployed pair: a pair's success is not its networks' apart), ties to the PD policy
+    that succeeds more on the true state, then to the lowest seeds."""
+    seeds = list(seeds)
+    rate = {(r["network"], r["seed"], r["estimator_seed"]): r["success_rate"] for r in rows}
+
+    def best(network):
+        return max(seeds, key=lambda sd: (rate[(network, sd, None)], -sd))
+
+    out = {name: best(name) for name, _, _ in NETWORKS if name not in ("estimator",)}
+    pd, est = max(((p, e) for p in seeds for e in seeds),
+                  key=lambda k: (rate[("policy_pd", k[0], k[1])],
+                                 rate[("policy_pd", k[0], None)], -k[0], -k[1]))
+    out.update(policy_pd=pd, estimator=est)
+    return {name: out[name] for name, _, _ in NETWORKS}
+
+
+def stage_select(run: Run, gait: str) -> dict:
+    """--seeds K: each network's seed by closed-loop validation (choose), from starts
+    drawn apart from the evaluation's (VALIDATION_SEED_OFFSET), every candidate as one
+    batched rollout where the evaluation batches. One seed: nothing to run."""
+    names = [name for name, _, _ in NETWORKS]
+    info = dict(seeds=list(run.seeds))
+    if len(run.seeds) == 1:
+        return dict(info, seconds=0.0, chosen={n: run.seed for n in names}, rows=[])
+    from experiments.results_io import device_name
+    from learning import train
+    from learning.controllers import make_controller
+    from learning.evaluate import evaluate
+    from mjx_solo.env import SoloEnv
+
+    env = SoloEnv()
+    nets = {(name, sd): train.load(run.net_dir(gait, name, sd)).predictor(0)
+            for name in names for sd in run.seeds}
+    ctrls = {}  # (network, seed, estimator seed or None) -> Controller
+    for sd in run.seeds:
+        for space in ("torque", "structured", "pd"):
+            ctrls[(f"policy_{space}", sd, None)] = make_controller(
+                env, gait, "state", space, policy=nets[(f"policy_{space}", sd)])
+        for es in run.seeds:
+            ctrls[("policy_pd", sd, es)] = make_controller(
+                env, gait, "estimator", "pd", policy=nets[("policy_pd", sd)],
+                estimator=nets[("estimator", es)])
+        ctrls[("end_to_end", sd, None)] = make_controller(
+            env, gait, "end_to_end", "pd", end_to_end=nets[("end_to_end", sd)])
+    ev = _eval_config(run, gait)
+    cfg = replace(ev, seed=ev.seed + VALIDATION_SEED_OFFSET, episodes=run.select_episodes)
+    log(f"{gait}: select from {len(run.seeds)} seeds: {len(ctrls)} candidates x "
+        f"{cfg.episodes} validation episodes x {cfg.seconds} s")
+    t0 = time.perf_counter()
+    res = evaluate(env, {_candidate(*k): c for k, c in ctrls.items()}, cfg,
+                   points=_points(run, env, gait), with_expert=False, progress=log,
+                   mixed=run.batched_eval())
+    dev = device_name()
+    rows = [dict(gait=gait, network=k[0], seed=k[1], estimator_seed=k[2],
+                 input="end_to_end" if k[0] == "end_to_end" else
+                 "state" if k[2] is None else "estimator", device=dev,
+                 episodes_seed=cfg.seed, seconds=cfg.seconds,
+                 **{f: res[_candidate(*k)].get(f) for f in ("n", "success_rate",
+                                                            "fall_time_s", "velocity_error")})
+            for k in ctrls]
+    chosen = choose(rows, run.seeds)
+    for r in rows:
+        r["chosen"] = chosen[r["network"]] == r["seed"] and (
+            r["estimator_seed"] is None or (r["network"] == "policy_pd"
+                                            and chosen["estimator"] == r["estimator_seed"]))
+    log(f"{gait}: chosen seeds {chosen}")
+    return dict(info, seconds=time.perf_counter() - t0, chosen=chosen, rows=rows,
+                validation_seed=cfg.seed, episodes=cfg.episodes)
 
 
 # a failing policy to show, first of these with a failed episode
@@ -850,7 +1041,8 @@ def stage_timing(run: Run, gait: str) -> dict:
     return dict(seconds=time.perf_counter() - t0, rows=rows)
 
 
-STAGE_FNS = dict(collect=stage_collect, train=stage_train, evaluate=stage_evaluate,
+STAGE_FNS = dict(collect=stage_collect, train=stage_train, select=stage_select,
+                 evaluate=stage_evaluate,
                  push=stage_push, timing=stage_timing, dagger=stage_dagger)
 
 
@@ -862,7 +1054,7 @@ def write_results(run: Run) -> None:
 
     run.results.mkdir(parents=True, exist_ok=True)
     tables = {"eval_success": [], "eval_episodes": [], "push_recovery": [], "timing": [],
-              "train_time": [], "pipeline_stages": []}
+              "train_time": [], "pipeline_stages": [], "seed_selection": []}
     dev = device_name()
     for g in run.gaits:
         for stage in STAGES:
@@ -871,6 +1063,8 @@ def write_results(run: Run) -> None:
                 info = json.loads(m.read_text())
             except (FileNotFoundError, json.JSONDecodeError):
                 continue
+            if stage == "select" and len(info.get("seeds", ())) <= 1:
+                continue  # one seed: nothing was chosen, no time
             row = dict(gait=g, stage=stage, device=info.get("device", dev),
                        seconds=round(info["seconds"], 1))
             if "compile_s" in info:  # markers from before: none
@@ -887,6 +1081,8 @@ def write_results(run: Run) -> None:
                 tables["push_recovery"] += info["rows"]
             elif stage == "timing":
                 tables["timing"] += info["rows"]
+            elif stage == "select":
+                tables["seed_selection"] += info.get("rows", [])
             elif stage == "train":
                 for name, n in info["networks"].items():
                     tables["train_time"].append(dict(gait=g, network=name, device=info["device"],
@@ -1102,12 +1298,13 @@ def _phase(run: Run, name: str, jobs: list, dev: str) -> None:
 
 
 def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
-    """--gait-procs: three phases, each timed as one wall clock (record_phase): the gaits'
+    """--gait-procs: phases, each timed as one wall clock (record_phase): the gaits'
     collections in processes side by side; the training here (with --group-gaits all
-    gaits at once); then each gait's evaluate, push and dagger stages in a process of its
-    own, and the timing stage of every gait in one CPU-only process beside them. Each
-    child is this script on its gaits and stages, writing the same stage markers (the
-    phase named in them), its log in WORK/logs; the results are written here."""
+    gaits at once); with --seeds K > 1 the gaits' select stages side by side; then each
+    gait's evaluate, push and dagger stages in a process of its own, and the timing
+    stage of every gait in one CPU-only process beside them. Each child is this script
+    on its gaits and stages, writing the same stage markers (the phase named in them),
+    its log in WORK/logs; the results are written here."""
     base = list(sys.argv[1:] if argv is None else argv)
     if "collect" in args.stages:
         _phase(run, "collect", [_child(run, base, "collect", [g], ["collect"], dev)
@@ -1122,6 +1319,13 @@ def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
             if gaits:
                 record_phase(run, "train", gaits, ["train"], time.perf_counter() - t0, 1, ok,
                              dev)
+    if "select" in args.stages:  # before the stages that use the chosen networks
+        todo = [g for g in run.gaits if run.done(g, "select") is None]
+        if len(run.seeds) == 1 or not todo:  # nothing to run (or done): here
+            run_stage(run, "select", clock, dev)
+        else:
+            _phase(run, "select", [_child(run, base, "select", [g], ["select"], dev)
+                                   for g in todo], dev)
     later = [st for st in GAIT_STAGES if st in args.stages]
     timing = [g for g in run.gaits if "timing" in args.stages and run.done(g, "timing") is None]
     if later or timing:

@@ -420,3 +420,107 @@ def test_gait_procs_runs_stages_side_by_side_and_counts_each_phase_once(tmp_path
     made.clear()
     reproduce.main(argv)
     assert made == []
+
+
+def _val_row(network, seed, rate, est=None):
+    return dict(gait="trot", network=network, seed=seed, estimator_seed=est, success_rate=rate)
+
+
+def test_choose_takes_each_network_by_its_own_validation_and_the_pd_pair_together():
+    rows = [_val_row(f"policy_{sp}", s, r) for sp, rates in
+            (("torque", (0.0, 0.0, 0.0)), ("structured", (0.5, 0.9, 0.7)),
+             ("pd", (1.0, 0.97, 0.99))) for s, r in enumerate(rates)]
+    rows += [_val_row("end_to_end", s, r) for s, r in enumerate((0.6, 0.6, 0.8))]
+    # policy 0 is the best on the state, but its pairs are weaker than (2, 1)
+    pairs = {(0, 0): 0.9, (0, 1): 0.93, (0, 2): 0.9, (1, 0): 0.95, (1, 1): 0.96,
+             (1, 2): 0.5, (2, 0): 0.8, (2, 1): 0.98, (2, 2): 0.97}
+    rows += [_val_row("policy_pd", p, r, e) for (p, e), r in pairs.items()]
+    assert reproduce.choose(rows, (0, 1, 2)) == dict(
+        policy_torque=0, policy_structured=1, policy_pd=2, estimator=1, end_to_end=2)
+    # a tie between pairs: the PD policy that does better on the state, then the lowest
+    pairs[(0, 0)] = pairs[(1, 1)] = 0.98
+    rows = [r for r in rows if r["estimator_seed"] is None] + [
+        _val_row("policy_pd", p, r, e) for (p, e), r in pairs.items()]
+    assert reproduce.choose(rows, (0, 1, 2))["policy_pd"] == 0
+    assert reproduce.choose(rows, (0, 1, 2))["estimator"] == 0
+    for r in rows:
+        r["success_rate"] = 1.0
+    assert set(reproduce.choose(rows, (0, 1, 2)).values()) == {0}
+
+
+def test_seeds_train_each_network_per_seed_and_the_later_stages_use_the_chosen(
+        tmp_path, monkeypatch):
+    """--seeds 2: every network trained for seeds 0 and 1 (nets/NAME and nets/seed1/NAME);
+    the select stage runs each candidate from validation starts (another perturbation
+    seed than the evaluation's) and the evaluation loads the chosen networks; the
+    seed_selection rows and the report's section say what was chosen from what."""
+    from test_train import synthetic
+
+    import learning.evaluate as E
+    from learning import store, train
+
+    with pytest.raises(ValueError, match="leave --train-procs at 1"):
+        reproduce.Run(reproduce.parse(["--quick", "--seeds", "2", "--train-procs", "2"]))
+    work, res = tmp_path / "w", tmp_path / "r"
+    w = store.ShardWriter(work / "trot" / "data", {"gait": "trot"}, {})
+    w.write(0, synthetic(k=8, t=40), 0)
+    w.finish()
+    (work / "trot" / "collect.json").write_text(json.dumps(dict(seconds=2.0)))
+    base = ["--quick", "--seeds", "2", "--group-policies", "--epochs", "1", "--work", str(work),
+            "--results", str(res)]
+    reproduce.main(base + ["--stages", "train"])
+    run = reproduce.Run(reproduce.parse(base))
+    for name, _, _ in reproduce.NETWORKS:
+        for s in (0, 1):
+            r = train.read_run(run.net_dir("trot", name, s))
+            assert r.step == 1 and r.seeds == (s,) and r.config.seed == s
+    assert run.net_dir("trot", "estimator", 1) == work / "trot" / "nets" / "seed1" / "estimator"
+    assert json.loads((work / "trot" / "train.json").read_text())["seeds"] == 2
+    with pytest.raises(SystemExit, match="none chosen for them yet: run the select stage"):
+        reproduce.main(base + ["--stages", "evaluate"])
+    with pytest.raises(SystemExit, match="trained with --seeds 2, not 3"):
+        reproduce.main([*base[:2], "3", *base[3:], "--stages", "select"])
+    seen = {}
+    # the rollouts faked: PD policy 1 with estimator 0 the best pair, seed 1 the best of
+    # the others, torque 0 (a tie: seed 0)
+
+    def fake_evaluate(env, controllers, cfg, **kw):
+        seen.update(names=sorted(controllers), seed=cfg.seed, episodes=cfg.episodes)
+
+        def rate(name):
+            if name.startswith("policy_torque"):
+                return 0.0
+            if "+" in name:
+                return 1.0 if name == "policy_pd@1+estimator@0" else 0.5
+            return 0.5 + 0.25 * name.endswith("@1")
+        return {n: dict(n=cfg.episodes, success_rate=rate(n), fall_time_s=None,
+                        velocity_error=None) for n in controllers}
+
+    monkeypatch.setattr(E, "evaluate", fake_evaluate)
+    monkeypatch.setattr(reproduce, "_points", lambda *a: {})  # no nominal trajectory
+    reproduce.main(base + ["--select-episodes", "8", "--stages", "select", "report"])
+    assert seen["seed"] == E.EvalConfig().seed + reproduce.VALIDATION_SEED_OFFSET
+    assert seen["episodes"] == 8 and len(seen["names"]) == 3 * 2 + 4 + 2
+    sel = json.loads((work / "trot" / "select.json").read_text())
+    assert sel["chosen"] == dict(policy_torque=0, policy_structured=1, policy_pd=1,
+                                 estimator=0, end_to_end=1)
+    rows = json.loads((res / "seed_selection.json").read_text())["rows"]
+    assert len(rows) == 12 and sum(r["chosen"] for r in rows) == 5
+    assert [(r["seed"], r["estimator_seed"]) for r in rows if r["chosen"]
+            and r["network"] == "policy_pd"] == [(1, None), (1, 0)]
+    loaded = []
+    real_load = train.load
+    monkeypatch.setattr(train, "load", lambda d, *a, **k: loaded.append(d) or real_load(d))
+    from mjx_solo.env import SoloEnv
+
+    ctrls = reproduce._controllers(run, SoloEnv(), "trot")
+    assert len(ctrls) == 7 and sorted(map(str, loaded)) == sorted(
+        str(run.net_dir("trot", n, s)) for n, s in sel["chosen"].items())
+    assert reproduce._seed_fields(run, "trot", "pd", "estimator") == dict(
+        policy_seed=1, estimator_seed=0, n_seeds=2, validation_success_rate=1.0)
+    assert reproduce._seed_fields(run, "trot", "torque", "estimator")[
+        "validation_success_rate"] is None  # validated on the state only
+    lines = report.selection_section(rows, [], ["trot"])
+    assert "| trot | policy_pd | estimator | 4 | 50% / 62% / 100% | seed 1, estimator " \
+           "seed 0 | 100% | - |" in lines
+    assert "Seed selection" in (res / "REPORT.md").read_text()
