@@ -65,7 +65,8 @@ TRAIN_DEFAULTS = dict(input_noise=0.0, n_hist=10, hist_pool=1, start_oversample=
                       phase_encoding="linear", vector_floor=0.0, orientation_floor=0.0)
 # what a train marker records beyond TrainConfig's fields, with the value of a marker
 # from before it existed
-MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear", seeds=1)
+MARKER_DEFAULTS = dict(TRAIN_DEFAULTS, policy_phase_encoding="linear", seeds=1,
+                       seed_networks=[])
 # the options of the networks that read the measurements (the policies keep the defaults,
 # but for the phase encoding: --policy-phase-encoding)
 HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
@@ -189,6 +190,10 @@ def parse(argv=None) -> argparse.Namespace:
                         "(from starts apart from the evaluation's; not in the paper: 1). On "
                         "a GPU with --group-policies or --group-gaits the seeds train as one "
                         "vmapped group, at little more time than one")
+    p.add_argument("--seed-networks", nargs="+", default=None, metavar="NAME",
+                   choices=[name for name, _, _ in NETWORKS],
+                   help="the networks --seeds applies to (default: all five; the others "
+                        "keep --seed), e.g. policy_pd estimator: the deployed pair")
     p.add_argument("--select-episodes", type=int, default=None,
                    help="validation episodes per candidate in the select stage (default: "
                         "the evaluation's episodes)")
@@ -296,6 +301,13 @@ class Run:
             raise ValueError(f"--seeds must be >= 1 and --seed >= 0, got {n_seeds}, "
                              f"{self.seed}")
         self.seeds = tuple(range(self.seed, self.seed + n_seeds))
+        names = [name for name, _, _ in NETWORKS]
+        picked = list(getattr(args, "seed_networks", None) or names)
+        bad = [n for n in picked if n not in names]
+        if bad:
+            raise ValueError(f"--seed-networks: unknown {bad}; from {names}")
+        # the networks trained with every seed (none: one seed), in NETWORKS' order
+        self.seed_networks = [n for n in names if n in picked] if n_seeds > 1 else []
         self.select_episodes = getattr(args, "select_episodes", None) or \
             self.scale.eval_episodes
         if self.select_episodes < 1:
@@ -365,19 +377,23 @@ class Run:
         return net_path(self.gait_dir(gait), name, self.seed if seed is None else seed,
                         self.seed)
 
+    def seeds_of(self, name: str) -> tuple:
+        """The seeds a network is trained with: --seeds' for --seed-networks, else --seed."""
+        return self.seeds if name in self.seed_networks else (self.seed,)
+
     def chosen(self, gait: str) -> dict:
         """{network name: seed} the later stages use: --seed's networks with one seed,
         else the select stage's choice (SystemExit saying what to run if it has not)."""
-        if len(self.seeds) == 1:
+        if not self.seed_networks:
             return {name: self.seed for name, _, _ in NETWORKS}
         try:
             m = json.loads(self.marker(gait, "select").read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             m = {}
-        if m.get("seeds") != list(self.seeds):
-            raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds)} seeds of each network "
-                             f"and none chosen for them yet: run the select stage first "
-                             f"(--stages select ...)")
+        if (m.get("seeds"), m.get("seed_networks")) != (list(self.seeds), self.seed_networks):
+            raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds)} seeds of "
+                             f"{', '.join(self.seed_networks)} and none chosen for them yet: "
+                             f"run the select stage first (--stages select ...)")
         return {k: int(v) for k, v in m["chosen"].items()}
 
     def chosen_dir(self, gait: str, name: str) -> Path:
@@ -449,7 +465,8 @@ class Run:
                     orientation_floor=self.orientation_floor("policy", gait),
                     **self.history("estimator"),
                     lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
-                    policy_phase_encoding=self.policy_phase_encoding, seeds=len(self.seeds))
+                    policy_phase_encoding=self.policy_phase_encoding, seeds=len(self.seeds),
+                    seed_networks=self.seed_networks)
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -551,19 +568,22 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
         from learning.train_group import train_group
 
         log(f"{gait}: train {what} as one group ({epochs} epochs, batch {s.batch_size})")
-        train_group([config(network, sp, sd) for _, sp in names for sd in run.seeds], arrays,
-                    [run.net_dir(gait, n, sd) for n, _ in names for sd in run.seeds],
+        members = [(n, sp, sd) for n, sp in names for sd in run.seeds_of(n)]
+        train_group([config(network, sp, sd) for _, sp, sd in members], arrays,
+                    [run.net_dir(gait, n, sd) for n, _, sd in members],
                     log_every=max(1, epochs // 10))
 
     grouped = [(name, space) for name, network, space in NETWORKS
                if network == "policy"] if run.group_policies else []
-    seeds = f" x {len(run.seeds)} seeds" if len(run.seeds) > 1 else ""
+    def seeds(n):
+        return f" x {len(run.seeds_of(n))} seeds" if len(run.seeds_of(n)) > 1 else ""
+
     if grouped and not _trained(run, [(gait, n, "policy", sp) for n, sp in grouped]):
-        group(grouped, "policy", ", ".join(n for n, _ in grouped) + seeds)
+        group(grouped, "policy", ", ".join(n + seeds(n) for n, _ in grouped))
     out, times = {}, []
     for name, network, space in NETWORKS:
-        if len(run.seeds) > 1 and not _trained(run, [(gait, name, network, space)]):
-            group([(name, space)], network, name + seeds)
+        if len(run.seeds_of(name)) > 1 and not _trained(run, [(gait, name, network, space)]):
+            group([(name, space)], network, name + seeds(name))
         cfg = config(network, space, run.seed)
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
         t0 = time.perf_counter()
@@ -595,7 +615,8 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
 def _trained(run: Run, members) -> bool:
     """Whether every seed of every (gait, run name, network, space) of members holds its
     last epoch."""
-    return all(_trained_seed(run, g, name, sd) for g, name, _, _ in members for sd in run.seeds)
+    return all(_trained_seed(run, g, name, sd) for g, name, _, _ in members
+               for sd in run.seeds_of(name))
 
 
 def _trained_seed(run: Run, gait: str, name: str, seed: int) -> bool:
@@ -616,7 +637,7 @@ def train_gaits_together(run: Run, gaits) -> None:
     from learning.train_group import train_all
 
     members = [(g, name, network, space, sd) for g in gaits
-               for name, network, space in NETWORKS for sd in run.seeds
+               for name, network, space in NETWORKS for sd in run.seeds_of(name)
                if not _trained_seed(run, g, name, sd)]
     if not members:
         return
@@ -743,13 +764,13 @@ def _seed_fields(run: Run, gait: str, space: str, inp: str) -> dict:
     out = dict(policy_seed=chosen[pol])
     if inp == "estimator":
         out["estimator_seed"] = chosen["estimator"]
-    if len(run.seeds) > 1:
+    if run.seed_networks:
         sel = json.loads(run.marker(gait, "select").read_text())
         est = chosen["estimator"] if inp == "estimator" else None
         # validated: each policy on the state, the PD policy with the estimators
         val = [r["success_rate"] for r in sel["rows"] if r["network"] == pol
                and r["seed"] == chosen[pol] and r["estimator_seed"] == est]
-        out.update(n_seeds=len(run.seeds),
+        out.update(n_seeds=len(run.seeds_of(pol)),
                    validation_success_rate=val[0] if val else None)
     return out
 
@@ -811,22 +832,22 @@ def _candidate(network: str, seed: int, estimator_seed: int | None = None) -> st
     return f"{network}@{seed}" + ("" if estimator_seed is None else f"+estimator@{estimator_seed}")
 
 
-def choose(rows: list[dict], seeds) -> dict:
+def choose(rows: list[dict], seeds_of) -> dict:
     """{network name: seed} from the select stage's validation rows (network, seed,
-    estimator_seed, success_rate): each policy's and the end-to-end network's seed by its
-    own success, and the PD policy with the estimator as the pair that succeeds most (the
-    deployed pair: a pair's success is not its networks' apart), ties to the PD policy
-    that succeeds more on the true state, then to the lowest seeds."""
-    seeds = list(seeds)
+    estimator_seed, success_rate); seeds_of(name): a network's seeds. Each policy's and
+    the end-to-end network's seed by its own success, and the PD policy with the
+    estimator as the pair that succeeds most (the deployed pair: a pair's success is not
+    its networks' apart), ties to the PD policy that succeeds more on the true state,
+    then to the lowest seeds. A network of one seed keeps it."""
     rate = {(r["network"], r["seed"], r["estimator_seed"]): r["success_rate"] for r in rows}
 
     def best(network):
-        return max(seeds, key=lambda sd: (rate[(network, sd, None)], -sd))
+        return max(seeds_of(network), key=lambda sd: (rate.get((network, sd, None), 0.0), -sd))
 
     out = {name: best(name) for name, _, _ in NETWORKS if name not in ("estimator",)}
-    pd, est = max(((p, e) for p in seeds for e in seeds),
-                  key=lambda k: (rate[("policy_pd", k[0], k[1])],
-                                 rate[("policy_pd", k[0], None)], -k[0], -k[1]))
+    pd, est = max(((p, e) for p in seeds_of("policy_pd") for e in seeds_of("estimator")),
+                  key=lambda k: (rate.get(("policy_pd", k[0], k[1]), 0.0),
+                                 rate.get(("policy_pd", k[0], None), 0.0), -k[0], -k[1]))
     out.update(policy_pd=pd, estimator=est)
     return {name: out[name] for name, _, _ in NETWORKS}
 
@@ -834,10 +855,13 @@ def choose(rows: list[dict], seeds) -> dict:
 def stage_select(run: Run, gait: str) -> dict:
     """--seeds K: each network's seed by closed-loop validation (choose), from starts
     drawn apart from the evaluation's (VALIDATION_SEED_OFFSET), every candidate as one
-    batched rollout where the evaluation batches. One seed: nothing to run."""
+    batched rollout where the evaluation batches: each seed of a policy of several on the
+    true state, every PD policy seed with every estimator seed where either has several
+    (and the PD seeds on the state, for ties), each end-to-end seed. One seed: nothing to
+    run."""
     names = [name for name, _, _ in NETWORKS]
-    info = dict(seeds=list(run.seeds))
-    if len(run.seeds) == 1:
+    info = dict(seeds=list(run.seeds), seed_networks=run.seed_networks)
+    if not run.seed_networks:
         return dict(info, seconds=0.0, chosen={n: run.seed for n in names}, rows=[])
     from experiments.results_io import device_name
     from learning import train
@@ -846,22 +870,29 @@ def stage_select(run: Run, gait: str) -> dict:
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
+    sof = run.seeds_of
+    pair = len(sof("policy_pd")) > 1 or len(sof("estimator")) > 1
     nets = {(name, sd): train.load(run.net_dir(gait, name, sd)).predictor(0)
-            for name in names for sd in run.seeds}
+            for name in names for sd in sof(name)
+            if len(sof(name)) > 1 or (pair and name in ("policy_pd", "estimator"))}
     ctrls = {}  # (network, seed, estimator seed or None) -> Controller
-    for sd in run.seeds:
-        for space in ("torque", "structured", "pd"):
-            ctrls[(f"policy_{space}", sd, None)] = make_controller(
-                env, gait, "state", space, policy=nets[(f"policy_{space}", sd)])
-        for es in run.seeds:
+    for space in ("torque", "structured", "pd"):
+        name = f"policy_{space}"
+        for sd in sof(name) if len(sof(name)) > 1 or (pair and space == "pd") else ():
+            ctrls[(name, sd, None)] = make_controller(env, gait, "state", space,
+                                                      policy=nets[(name, sd)])
+    for sd in sof("policy_pd") if pair else ():
+        for es in sof("estimator"):
             ctrls[("policy_pd", sd, es)] = make_controller(
                 env, gait, "estimator", "pd", policy=nets[("policy_pd", sd)],
                 estimator=nets[("estimator", es)])
+    for sd in sof("end_to_end") if len(sof("end_to_end")) > 1 else ():
         ctrls[("end_to_end", sd, None)] = make_controller(
             env, gait, "end_to_end", "pd", end_to_end=nets[("end_to_end", sd)])
     ev = _eval_config(run, gait)
     cfg = replace(ev, seed=ev.seed + VALIDATION_SEED_OFFSET, episodes=run.select_episodes)
-    log(f"{gait}: select from {len(run.seeds)} seeds: {len(ctrls)} candidates x "
+    log(f"{gait}: select from {len(run.seeds)} seeds of {', '.join(run.seed_networks)}: "
+        f"{len(ctrls)} candidates x "
         f"{cfg.episodes} validation episodes x {cfg.seconds} s")
     t0 = time.perf_counter()
     res = evaluate(env, {_candidate(*k): c for k, c in ctrls.items()}, cfg,
@@ -875,7 +906,7 @@ def stage_select(run: Run, gait: str) -> dict:
                  **{f: res[_candidate(*k)].get(f) for f in ("n", "success_rate",
                                                             "fall_time_s", "velocity_error")})
             for k in ctrls]
-    chosen = choose(rows, run.seeds)
+    chosen = choose(rows, sof)
     for r in rows:
         r["chosen"] = chosen[r["network"]] == r["seed"] and (
             r["estimator_seed"] is None or (r["network"] == "policy_pd"
@@ -1063,7 +1094,7 @@ def write_results(run: Run) -> None:
                 info = json.loads(m.read_text())
             except (FileNotFoundError, json.JSONDecodeError):
                 continue
-            if stage == "select" and len(info.get("seeds", ())) <= 1:
+            if stage == "select" and not info.get("rows"):
                 continue  # one seed: nothing was chosen, no time
             row = dict(gait=g, stage=stage, device=info.get("device", dev),
                        seconds=round(info["seconds"], 1))
@@ -1321,7 +1352,7 @@ def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
                              dev)
     if "select" in args.stages:  # before the stages that use the chosen networks
         todo = [g for g in run.gaits if run.done(g, "select") is None]
-        if len(run.seeds) == 1 or not todo:  # nothing to run (or done): here
+        if not run.seed_networks or not todo:  # nothing to run (or done): here
             run_stage(run, "select", clock, dev)
         else:
             _phase(run, "select", [_child(run, base, "select", [g], ["select"], dev)

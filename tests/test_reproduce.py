@@ -435,17 +435,28 @@ def test_choose_takes_each_network_by_its_own_validation_and_the_pd_pair_togethe
     pairs = {(0, 0): 0.9, (0, 1): 0.93, (0, 2): 0.9, (1, 0): 0.95, (1, 1): 0.96,
              (1, 2): 0.5, (2, 0): 0.8, (2, 1): 0.98, (2, 2): 0.97}
     rows += [_val_row("policy_pd", p, r, e) for (p, e), r in pairs.items()]
-    assert reproduce.choose(rows, (0, 1, 2)) == dict(
+    assert reproduce.choose(rows, lambda n: (0, 1, 2)) == dict(
         policy_torque=0, policy_structured=1, policy_pd=2, estimator=1, end_to_end=2)
     # a tie between pairs: the PD policy that does better on the state, then the lowest
     pairs[(0, 0)] = pairs[(1, 1)] = 0.98
     rows = [r for r in rows if r["estimator_seed"] is None] + [
         _val_row("policy_pd", p, r, e) for (p, e), r in pairs.items()]
-    assert reproduce.choose(rows, (0, 1, 2))["policy_pd"] == 0
-    assert reproduce.choose(rows, (0, 1, 2))["estimator"] == 0
+    assert reproduce.choose(rows, lambda n: (0, 1, 2))["policy_pd"] == 0
+    assert reproduce.choose(rows, lambda n: (0, 1, 2))["estimator"] == 0
     for r in rows:
         r["success_rate"] = 1.0
-    assert set(reproduce.choose(rows, (0, 1, 2)).values()) == {0}
+    assert set(reproduce.choose(rows, lambda n: (0, 1, 2)).values()) == {0}
+    # --seed-networks: the pair's seeds only; the other networks keep --seed (here 4)
+    run = reproduce.Run(reproduce.parse(["--quick", "--seed", "4", "--seeds", "3",
+                                         "--seed-networks", "estimator", "policy_pd"]))
+    assert run.seed_networks == ["policy_pd", "estimator"]
+    assert run.seeds_of("estimator") == (4, 5, 6) and run.seeds_of("end_to_end") == (4,)
+    rows = [_val_row("policy_pd", p, 0.9 + 0.01 * (p == 5) + 0.02 * (e == 6), e)
+            for p in (4, 5, 6) for e in (4, 5, 6)]
+    assert reproduce.choose(rows, run.seeds_of) == dict(
+        policy_torque=4, policy_structured=4, policy_pd=5, estimator=6, end_to_end=4)
+    assert reproduce.Run(reproduce.parse(["--quick", "--seed-networks", "estimator"])
+                         ).seed_networks == []  # one seed: nothing to choose
 
 
 def test_seeds_train_each_network_per_seed_and_the_later_stages_use_the_chosen(
