@@ -123,6 +123,13 @@ def _floor(text: str) -> float:
     return x
 
 
+def _seeds(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise ValueError(f"seeds must be >= 1, got {n}")
+    return n
+
+
 def _schedule(text: str) -> str:
     if text not in LR_SCHEDULES:
         raise ValueError(f"unknown learning-rate schedule {text!r}; one of {LR_SCHEDULES}")
@@ -184,8 +191,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--redo", nargs="*", default=[], choices=STAGES,
                    help="rerun these stages even if their markers exist")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", type=int, default=1, metavar="K",
-                   help="train K seeds of every network (--seed, --seed + 1, ...) and deploy "
+    p.add_argument("--seeds", nargs="+", default=None, metavar="[GAIT=]K",
+                   help="train K seeds of every network (--seed, --seed + 1, ...; K for every "
+                        "gait, GAIT=K for one) and deploy "
                         "the one of each that the select stage's validation rollouts pick "
                         "(from starts apart from the evaluation's; not in the paper: 1). On "
                         "a GPU with --group-policies or --group-gaits the seeds train as one "
@@ -296,18 +304,15 @@ class Run:
                                         else ROOT / "results")
         self.redo = set(args.redo)
         self.seed = args.seed
-        n_seeds = int(getattr(args, "seeds", 1))
-        if n_seeds < 1 or self.seed < 0:
-            raise ValueError(f"--seeds must be >= 1 and --seed >= 0, got {n_seeds}, "
-                             f"{self.seed}")
-        self.seeds = tuple(range(self.seed, self.seed + n_seeds))
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        self._n_seeds = per_gait(getattr(args, "seeds", None), "--seeds", _seeds, 1)
         names = [name for name, _, _ in NETWORKS]
         picked = list(getattr(args, "seed_networks", None) or names)
         bad = [n for n in picked if n not in names]
         if bad:
             raise ValueError(f"--seed-networks: unknown {bad}; from {names}")
-        # the networks trained with every seed (none: one seed), in NETWORKS' order
-        self.seed_networks = [n for n in names if n in picked] if n_seeds > 1 else []
+        self._seed_networks = [n for n in names if n in picked]  # in NETWORKS' order
         self.select_episodes = getattr(args, "select_episodes", None) or \
             self.scale.eval_episodes
         if self.select_episodes < 1:
@@ -315,7 +320,7 @@ class Run:
         self.train_procs = args.train_procs
         if self.train_procs < 1:
             raise ValueError(f"--train-procs must be >= 1, got {self.train_procs}")
-        if self.train_procs > 1 and n_seeds > 1:
+        if self.train_procs > 1 and max(self._n_seeds.values()) > 1:
             raise ValueError("--seeds trains each network's seeds as one vmapped group in "
                              "this process: leave --train-procs at 1")
         self.gait_procs = int(getattr(args, "gait_procs", 1))
@@ -377,23 +382,33 @@ class Run:
         return net_path(self.gait_dir(gait), name, self.seed if seed is None else seed,
                         self.seed)
 
-    def seeds_of(self, name: str) -> tuple:
-        """The seeds a network is trained with: --seeds' for --seed-networks, else --seed."""
-        return self.seeds if name in self.seed_networks else (self.seed,)
+    def seeds(self, gait: str) -> tuple:
+        """A gait's --seeds: --seed, --seed + 1, ..."""
+        return tuple(range(self.seed, self.seed + self._n_seeds.get(gait, self._n_seeds[None])))
+
+    def seed_networks(self, gait: str) -> list:
+        """The networks of a gait trained with its seeds (--seed-networks; none: one seed)."""
+        return list(self._seed_networks) if len(self.seeds(gait)) > 1 else []
+
+    def seeds_of(self, gait: str, name: str) -> tuple:
+        """The seeds a network is trained with: the gait's --seeds for --seed-networks,
+        else --seed."""
+        return self.seeds(gait) if name in self.seed_networks(gait) else (self.seed,)
 
     def chosen(self, gait: str) -> dict:
         """{network name: seed} the later stages use: --seed's networks with one seed,
         else the select stage's choice (SystemExit saying what to run if it has not)."""
-        if not self.seed_networks:
+        if not self.seed_networks(gait):
             return {name: self.seed for name, _, _ in NETWORKS}
         try:
             m = json.loads(self.marker(gait, "select").read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             m = {}
-        if (m.get("seeds"), m.get("seed_networks")) != (list(self.seeds), self.seed_networks):
-            raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds)} seeds of "
-                             f"{', '.join(self.seed_networks)} and none chosen for them yet: "
-                             f"run the select stage first (--stages select ...)")
+        if (m.get("seeds"), m.get("seed_networks")) != (list(self.seeds(gait)),
+                                                        self.seed_networks(gait)):
+            raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds(gait))} seeds of "
+                             f"{', '.join(self.seed_networks(gait))} and none chosen for them "
+                             f"yet: run the select stage first (--stages select ...)")
         return {k: int(v) for k, v in m["chosen"].items()}
 
     def chosen_dir(self, gait: str, name: str) -> Path:
@@ -465,8 +480,8 @@ class Run:
                     orientation_floor=self.orientation_floor("policy", gait),
                     **self.history("estimator"),
                     lr_schedule=self.lr_schedule(gait), precise_bn=self.precise_bn,
-                    policy_phase_encoding=self.policy_phase_encoding, seeds=len(self.seeds),
-                    seed_networks=self.seed_networks)
+                    policy_phase_encoding=self.policy_phase_encoding,
+                    seeds=len(self.seeds(gait)), seed_networks=self.seed_networks(gait))
 
     def finish(self, gait: str, stage: str, info: dict) -> dict:
         m = self.marker(gait, stage)
@@ -568,7 +583,7 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
         from learning.train_group import train_group
 
         log(f"{gait}: train {what} as one group ({epochs} epochs, batch {s.batch_size})")
-        members = [(n, sp, sd) for n, sp in names for sd in run.seeds_of(n)]
+        members = [(n, sp, sd) for n, sp in names for sd in run.seeds_of(gait, n)]
         train_group([config(network, sp, sd) for _, sp, sd in members], arrays,
                     [run.net_dir(gait, n, sd) for n, _, sd in members],
                     log_every=max(1, epochs // 10))
@@ -576,13 +591,15 @@ def stage_train(run: Run, gait: str, shared_with=()) -> dict:
     grouped = [(name, space) for name, network, space in NETWORKS
                if network == "policy"] if run.group_policies else []
     def seeds(n):
-        return f" x {len(run.seeds_of(n))} seeds" if len(run.seeds_of(n)) > 1 else ""
+        k = len(run.seeds_of(gait, n))
+        return f" x {k} seeds" if k > 1 else ""
 
     if grouped and not _trained(run, [(gait, n, "policy", sp) for n, sp in grouped]):
         group(grouped, "policy", ", ".join(n + seeds(n) for n, _ in grouped))
     out, times = {}, []
     for name, network, space in NETWORKS:
-        if len(run.seeds_of(name)) > 1 and not _trained(run, [(gait, name, network, space)]):
+        if len(run.seeds_of(gait, name)) > 1 and not _trained(run,
+                                                             [(gait, name, network, space)]):
             group([(name, space)], network, name + seeds(name))
         cfg = config(network, space, run.seed)
         log(f"{gait}: train {name} ({epochs} epochs, batch {s.batch_size})")
@@ -616,7 +633,7 @@ def _trained(run: Run, members) -> bool:
     """Whether every seed of every (gait, run name, network, space) of members holds its
     last epoch."""
     return all(_trained_seed(run, g, name, sd) for g, name, _, _ in members
-               for sd in run.seeds_of(name))
+               for sd in run.seeds_of(g, name))
 
 
 def _trained_seed(run: Run, gait: str, name: str, seed: int) -> bool:
@@ -637,7 +654,7 @@ def train_gaits_together(run: Run, gaits) -> None:
     from learning.train_group import train_all
 
     members = [(g, name, network, space, sd) for g in gaits
-               for name, network, space in NETWORKS for sd in run.seeds_of(name)
+               for name, network, space in NETWORKS for sd in run.seeds_of(g, name)
                if not _trained_seed(run, g, name, sd)]
     if not members:
         return
@@ -764,13 +781,13 @@ def _seed_fields(run: Run, gait: str, space: str, inp: str) -> dict:
     out = dict(policy_seed=chosen[pol])
     if inp == "estimator":
         out["estimator_seed"] = chosen["estimator"]
-    if run.seed_networks:
+    if run.seed_networks(gait):
         sel = json.loads(run.marker(gait, "select").read_text())
         est = chosen["estimator"] if inp == "estimator" else None
         # validated: each policy on the state, the PD policy with the estimators
         val = [r["success_rate"] for r in sel["rows"] if r["network"] == pol
                and r["seed"] == chosen[pol] and r["estimator_seed"] == est]
-        out.update(n_seeds=len(run.seeds_of(pol)),
+        out.update(n_seeds=len(run.seeds_of(gait, pol)),
                    validation_success_rate=val[0] if val else None)
     return out
 
@@ -860,8 +877,8 @@ def stage_select(run: Run, gait: str) -> dict:
     (and the PD seeds on the state, for ties), each end-to-end seed. One seed: nothing to
     run."""
     names = [name for name, _, _ in NETWORKS]
-    info = dict(seeds=list(run.seeds), seed_networks=run.seed_networks)
-    if not run.seed_networks:
+    info = dict(seeds=list(run.seeds(gait)), seed_networks=run.seed_networks(gait))
+    if not run.seed_networks(gait):
         return dict(info, seconds=0.0, chosen={n: run.seed for n in names}, rows=[])
     from experiments.results_io import device_name
     from learning import train
@@ -870,7 +887,9 @@ def stage_select(run: Run, gait: str) -> dict:
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
-    sof = run.seeds_of
+    def sof(name):
+        return run.seeds_of(gait, name)
+
     pair = len(sof("policy_pd")) > 1 or len(sof("estimator")) > 1
     nets = {(name, sd): train.load(run.net_dir(gait, name, sd)).predictor(0)
             for name in names for sd in sof(name)
@@ -891,7 +910,8 @@ def stage_select(run: Run, gait: str) -> dict:
             env, gait, "end_to_end", "pd", end_to_end=nets[("end_to_end", sd)])
     ev = _eval_config(run, gait)
     cfg = replace(ev, seed=ev.seed + VALIDATION_SEED_OFFSET, episodes=run.select_episodes)
-    log(f"{gait}: select from {len(run.seeds)} seeds of {', '.join(run.seed_networks)}: "
+    log(f"{gait}: select from {len(run.seeds(gait))} seeds of "
+        f"{', '.join(run.seed_networks(gait))}: "
         f"{len(ctrls)} candidates x "
         f"{cfg.episodes} validation episodes x {cfg.seconds} s")
     t0 = time.perf_counter()
@@ -1351,12 +1371,11 @@ def side_by_side(run: Run, args, argv, clock: CompileClock, dev: str) -> None:
                 record_phase(run, "train", gaits, ["train"], time.perf_counter() - t0, 1, ok,
                              dev)
     if "select" in args.stages:  # before the stages that use the chosen networks
-        todo = [g for g in run.gaits if run.done(g, "select") is None]
-        if not run.seed_networks or not todo:  # nothing to run (or done): here
-            run_stage(run, "select", clock, dev)
-        else:
+        heavy = [g for g in run.gaits if run.done(g, "select") is None and run.seed_networks(g)]
+        if heavy:  # the gaits with seeds to choose from, side by side
             _phase(run, "select", [_child(run, base, "select", [g], ["select"], dev)
-                                   for g in todo], dev)
+                                   for g in heavy], dev)
+        run_stage(run, "select", clock, dev)  # the others: nothing to run, here
     later = [st for st in GAIT_STAGES if st in args.stages]
     timing = [g for g in run.gaits if "timing" in args.stages and run.done(g, "timing") is None]
     if later or timing:

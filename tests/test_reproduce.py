@@ -447,16 +447,21 @@ def test_choose_takes_each_network_by_its_own_validation_and_the_pd_pair_togethe
         r["success_rate"] = 1.0
     assert set(reproduce.choose(rows, lambda n: (0, 1, 2)).values()) == {0}
     # --seed-networks: the pair's seeds only; the other networks keep --seed (here 4)
-    run = reproduce.Run(reproduce.parse(["--quick", "--seed", "4", "--seeds", "3",
+    # and --seeds per gait: trot's three, the others one
+    run = reproduce.Run(reproduce.parse(["--quick", "--seed", "4", "--seeds", "1", "trot=3",
                                          "--seed-networks", "estimator", "policy_pd"]))
-    assert run.seed_networks == ["policy_pd", "estimator"]
-    assert run.seeds_of("estimator") == (4, 5, 6) and run.seeds_of("end_to_end") == (4,)
+    assert run.seed_networks("trot") == ["policy_pd", "estimator"]
+    assert run.seeds_of("trot", "estimator") == (4, 5, 6)
+    assert run.seeds_of("trot", "end_to_end") == (4,) == run.seeds_of("jump", "estimator")
+    assert run.seed_networks("jump") == [] and run.chosen("jump")["estimator"] == 4
     rows = [_val_row("policy_pd", p, 0.9 + 0.01 * (p == 5) + 0.02 * (e == 6), e)
             for p in (4, 5, 6) for e in (4, 5, 6)]
-    assert reproduce.choose(rows, run.seeds_of) == dict(
+    assert reproduce.choose(rows, lambda n: run.seeds_of("trot", n)) == dict(
         policy_torque=4, policy_structured=4, policy_pd=5, estimator=6, end_to_end=4)
     assert reproduce.Run(reproduce.parse(["--quick", "--seed-networks", "estimator"])
-                         ).seed_networks == []  # one seed: nothing to choose
+                         ).seed_networks("trot") == []  # one seed: nothing to choose
+    with pytest.raises(ValueError, match="seeds must be >= 1"):
+        reproduce.Run(reproduce.parse(["--quick", "--seeds", "trot=0"]))
 
 
 def test_seeds_train_each_network_per_seed_and_the_later_stages_use_the_chosen(
