@@ -43,6 +43,7 @@ paper-scale results are not overwritten by a quick run).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -395,11 +396,12 @@ class Run:
         else --seed."""
         return self.seeds(gait) if name in self.seed_networks(gait) else (self.seed,)
 
-    def chosen(self, gait: str) -> dict:
-        """{network name: seed} the later stages use: --seed's networks with one seed,
-        else the select stage's choice (SystemExit saying what to run if it has not)."""
+    def selection(self, gait: str) -> dict:
+        """The select stage's marker the later stages use ({"chosen": {network name: seed},
+        "rows": validation rows}): --seed's networks and no rows with one seed, else the
+        stage's (SystemExit saying what to run if it has not run for these seeds)."""
         if not self.seed_networks(gait):
-            return {name: self.seed for name, _, _ in NETWORKS}
+            return dict(chosen={name: self.seed for name, _, _ in NETWORKS}, rows=[])
         try:
             m = json.loads(self.marker(gait, "select").read_text())
         except (FileNotFoundError, json.JSONDecodeError):
@@ -409,7 +411,11 @@ class Run:
             raise SystemExit(f"{self.gait_dir(gait)}: {len(self.seeds(gait))} seeds of "
                              f"{', '.join(self.seed_networks(gait))} and none chosen for them "
                              f"yet: run the select stage first (--stages select ...)")
-        return {k: int(v) for k, v in m["chosen"].items()}
+        return dict(m, chosen={k: int(v) for k, v in m["chosen"].items()})
+
+    def chosen(self, gait: str) -> dict:
+        """{network name: seed} the later stages use (selection)."""
+        return self.selection(gait)["chosen"]
 
     def chosen_dir(self, gait: str, name: str) -> Path:
         return self.net_dir(gait, name, self.chosen(gait)[name])
@@ -736,7 +742,8 @@ def _controllers(run: Run, env, gait: str) -> dict:
     from learning import train
     from learning.controllers import make_controller
 
-    nets = {name: train.load(run.chosen_dir(gait, name)).predictor(0)
+    chosen = run.chosen(gait)
+    nets = {name: train.load(run.net_dir(gait, name, chosen[name])).predictor(0)
             for name, _, _ in NETWORKS}
     out = {}
     for space in ("torque", "structured", "pd"):
@@ -772,17 +779,16 @@ def _eval_config(run: Run, gait: str):
     return EvalConfig(gait=gait, episodes=s.eval_episodes, seconds=s.eval_seconds).resolved()
 
 
-def _seed_fields(run: Run, gait: str, space: str, inp: str) -> dict:
-    """An evaluation row's seeds: its networks' (policy_seed, and estimator_seed with the
-    estimator) and, with --seeds K > 1, K and the chosen controller's validation success
-    (the select stage's, from other starts)."""
-    chosen = run.chosen(gait)
+def _seed_fields(run: Run, gait: str, sel: dict, space: str, inp: str) -> dict:
+    """An evaluation row's seeds (sel: run.selection(gait)): its networks' (policy_seed,
+    and estimator_seed with the estimator) and, with --seeds K > 1, K and the chosen
+    controller's validation success (the select stage's, from other starts)."""
+    chosen = sel["chosen"]
     pol = "end_to_end" if inp == "end_to_end" else f"policy_{space}"
     out = dict(policy_seed=chosen[pol])
     if inp == "estimator":
         out["estimator_seed"] = chosen["estimator"]
     if run.seed_networks(gait):
-        sel = json.loads(run.marker(gait, "select").read_text())
         est = chosen["estimator"] if inp == "estimator" else None
         # validated: each policy on the state, the PD policy with the estimators
         val = [r["success_rate"] for r in sel["rows"] if r["network"] == pol
@@ -810,10 +816,11 @@ def stage_evaluate(run: Run, gait: str) -> dict:
     dev = device_name()
     rows = [dict(gait=gait, action_space="nmpc", input="expert", device=dev,
                  seconds=cfg.seconds, **res["expert"])]
+    sel = run.selection(gait)
     rows += [dict(gait=gait, action_space=a, input=i, device=dev, seconds=cfg.seconds,
                   train_input_noise=run.noise("end_to_end" if i == "end_to_end" else "policy",
                                               gait),
-                  **res[f"{a}/{i}"], **history_fields(c), **_seed_fields(run, gait, a, i))
+                  **res[f"{a}/{i}"], **history_fields(c), **_seed_fields(run, gait, sel, a, i))
              for (a, i), c in ctrls.items()]
     # one row per valid start and controller (eval_episodes.json): compare start by start
     names = {"expert": ("nmpc", "expert")} | {f"{a}/{i}": (a, i) for a, i in ctrls}
@@ -861,7 +868,8 @@ def choose(rows: list[dict], seeds_of) -> dict:
     def best(network):
         return max(seeds_of(network), key=lambda sd: (rate.get((network, sd, None), 0.0), -sd))
 
-    out = {name: best(name) for name, _, _ in NETWORKS if name not in ("estimator",)}
+    out = {name: best(name) for name, _, _ in NETWORKS if name not in ("policy_pd",
+                                                                       "estimator")}
     pd, est = max(((p, e) for p in seeds_of("policy_pd") for e in seeds_of("estimator")),
                   key=lambda k: (rate.get(("policy_pd", k[0], k[1]), 0.0),
                                  rate.get(("policy_pd", k[0], None), 0.0), -k[0], -k[1]))
@@ -887,27 +895,29 @@ def stage_select(run: Run, gait: str) -> dict:
     from mjx_solo.env import SoloEnv
 
     env = SoloEnv()
+
     def sof(name):
         return run.seeds_of(gait, name)
 
+    @functools.cache
+    def net(name, sd):  # each candidate network loaded once
+        return train.load(run.net_dir(gait, name, sd)).predictor(0)
+
     pair = len(sof("policy_pd")) > 1 or len(sof("estimator")) > 1
-    nets = {(name, sd): train.load(run.net_dir(gait, name, sd)).predictor(0)
-            for name in names for sd in sof(name)
-            if len(sof(name)) > 1 or (pair and name in ("policy_pd", "estimator"))}
     ctrls = {}  # (network, seed, estimator seed or None) -> Controller
     for space in ("torque", "structured", "pd"):
         name = f"policy_{space}"
         for sd in sof(name) if len(sof(name)) > 1 or (pair and space == "pd") else ():
             ctrls[(name, sd, None)] = make_controller(env, gait, "state", space,
-                                                      policy=nets[(name, sd)])
+                                                      policy=net(name, sd))
     for sd in sof("policy_pd") if pair else ():
         for es in sof("estimator"):
             ctrls[("policy_pd", sd, es)] = make_controller(
-                env, gait, "estimator", "pd", policy=nets[("policy_pd", sd)],
-                estimator=nets[("estimator", es)])
+                env, gait, "estimator", "pd", policy=net("policy_pd", sd),
+                estimator=net("estimator", es))
     for sd in sof("end_to_end") if len(sof("end_to_end")) > 1 else ():
         ctrls[("end_to_end", sd, None)] = make_controller(
-            env, gait, "end_to_end", "pd", end_to_end=nets[("end_to_end", sd)])
+            env, gait, "end_to_end", "pd", end_to_end=net("end_to_end", sd))
     ev = _eval_config(run, gait)
     cfg = replace(ev, seed=ev.seed + VALIDATION_SEED_OFFSET, episodes=run.select_episodes)
     log(f"{gait}: select from {len(run.seeds(gait))} seeds of "

@@ -532,9 +532,10 @@ def test_seeds_train_each_network_per_seed_and_the_later_stages_use_the_chosen(
     ctrls = reproduce._controllers(run, SoloEnv(), "trot")
     assert len(ctrls) == 7 and sorted(map(str, loaded)) == sorted(
         str(run.net_dir("trot", n, s)) for n, s in sel["chosen"].items())
-    assert reproduce._seed_fields(run, "trot", "pd", "estimator") == dict(
+    sel = run.selection("trot")
+    assert reproduce._seed_fields(run, "trot", sel, "pd", "estimator") == dict(
         policy_seed=1, estimator_seed=0, n_seeds=2, validation_success_rate=1.0)
-    assert reproduce._seed_fields(run, "trot", "torque", "estimator")[
+    assert reproduce._seed_fields(run, "trot", sel, "torque", "estimator")[
         "validation_success_rate"] is None  # validated on the state only
     lines = report.selection_section(rows, [], ["trot"])
     assert "| trot | policy_pd | estimator | 4 | 50% / 62% / 100% | seed 1, estimator " \
