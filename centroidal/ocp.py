@@ -87,9 +87,9 @@ class CentroidalConfig:
     tol_dual: float = 1e-2  # and dual residual < tol_dual * ||multipliers rho P||
     balance: float = 10.0  # residual balancing: rho x2 / x0.5 when one relative residual
     #                        exceeds the other this many times (0 disables it)
-    relax: float = 1.0  # over-relaxation alpha of the state block (admm.py; 1: plain ADMM:
-    #                     1.8 cut perturbed jump solves 37 -> 30 iterations but its closed
-    #                     loop fell, see README)
+    relax: float = 1.0  # over-relaxation alpha of the state block (admm.py; 1: plain ADMM;
+    #                     the jump's is 1.4, see _RELAX: 1.8 cut perturbed jump solves
+    #                     37 -> 30 iterations but its closed loop fell, see README)
     # Under vmap (see admm.solve): the whole batch runs lockstep_iters iterations
     # together, then the problems still going are gathered, straggler_chunk of the batch
     # at a time, and finished alone (batching.plain: 0 or >= max_iters, plain vmap).
@@ -133,9 +133,17 @@ _WEIGHTS = {
 }
 
 
-# Jump: from perturbed in-flight states the common (3, 0.2, 2) left 16% of problems
-# unconverged after 300 iterations; (1, 0.5, 1) converges all in 52 on average (max 95).
-_RHO_SCALE = {"jump": (1.0, 0.5, 1.0)}
+# Jump: the common rho_scale (3, 0.2, 2) with over-relaxation 1.4. Before (2026-12-24)
+# it had (1, 0.5, 1) without relaxation (with (3, 0.2, 2) alone, 16% of perturbed
+# in-flight problems were unconverged after 300 iterations). Measured 2026-12-24 on
+# follow_plans replans at 30 phases of the jump, warm-started, 48 states each (iterations
+# do not depend on the machine): perturbations 4x the benchmark's, old 44.9 iterations
+# mean, 98.8% converged (89.6% at the worst phase), this 26.3, 100%, cold 47.9 / 99.9%
+# against 24.0 / 100%, median costs the same to 1%; the benchmark's state 37.1 -> 20.7
+# (max 41 -> 28). The jump expert's closed loop, 64 perturbed starts x 5 s
+# (mpc_robustness, factor 1, the same starts): 63 and 62 survive.
+_RHO_SCALE: dict[str, Vec3] = {}
+_RELAX = {"jump": 1.4}
 
 
 def default_config(gait: str, **overrides) -> CentroidalConfig:
@@ -144,6 +152,8 @@ def default_config(gait: str, **overrides) -> CentroidalConfig:
     base = CentroidalConfig(weights=_WEIGHTS[gait])
     if gait in _RHO_SCALE:
         base = replace(base, rho_scale=_RHO_SCALE[gait])
+    if gait in _RELAX:
+        base = replace(base, relax=_RELAX[gait])
     cfg = replace(base, **overrides)
     cfg.validate()
     return cfg

@@ -16,7 +16,9 @@ mjx_solo/precision.py), --plain-vmap with the batch in lockstep to its slowest p
 (see admm.solve), --compaction L:F ... with other compaction settings (L iterations in
 lockstep, then chunks of F x the batch: CentroidalConfig.lockstep_iters and
 straggler_chunk; the default 32:0.0625 suits the CPU, whose cost is about linear in the
-batch, a GPU's is not), all in the same run and on the same problems (the steady state
+batch, a GPU's is not), --solver "K=V,..." ... with other ADMM settings of the gaits'
+configuration (e.g. "rho_scale=(3,0.2,2),relax=1.4"; the rows carry them as `solver`), all
+in the same run and on the same problems (the steady state
 is computed once per gait, at the first precision). Writes
 experiments/results/bench_centroidal.json with rows {device, gait, batch, warm,
 start, matmul_precision, lockstep_iters, straggler_chunk, solves_per_s, latency_ms, iters_mean,
@@ -50,7 +52,39 @@ def KEY(r: dict) -> tuple:
     if _plain_vmap(lock, CentroidalConfig.max_iters, r["batch"]):  # the bench keeps max_iters
         lock, chunk = 0, None
     return (r["gait"], r["batch"], r["warm"], prec, lock, chunk, r.get("cpu_runtime", "thunk"),
-            _start(r))
+            _start(r), _solver_key(r))
+
+
+def _solver_key(r: dict) -> str:
+    """A row's ADMM overrides of the gait's default configuration ("" for none)."""
+    return ",".join(f"{k}={v}" for k, v in sorted(r.get("solver", {}).items()))
+
+
+# the CentroidalConfig fields --solver may set (the solver's, not the problem's)
+SOLVER_FIELDS = ("rho", "rho_scale", "relax", "balance", "inner_iters", "max_iters")
+
+
+def _solver(text: str) -> dict:
+    """"K=V,K=V" -> {K: V}: overrides of the ADMM settings in SOLVER_FIELDS, checked by
+    building the trot configuration with them."""
+    import ast
+
+    from centroidal.ocp import default_config
+
+    try:
+        tree = ast.parse(f"dict({text})", mode="eval").body
+        if not isinstance(tree, ast.Call) or tree.args:
+            raise ValueError("want K=V pairs")
+        over = {k.arg: ast.literal_eval(k.value) for k in tree.keywords}
+        bad = sorted(set(over) - set(SOLVER_FIELDS))
+        if bad:
+            raise ValueError(f"unknown solver setting(s) {bad}; choose from {SOLVER_FIELDS}")
+        over = {k: tuple(map(float, v)) if isinstance(v, (tuple, list)) else v
+                for k, v in over.items()}
+        default_config("trot", **over)
+    except (SyntaxError, ValueError, TypeError) as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: {e}")
+    return over
 
 
 def _start(r: dict) -> str:
@@ -106,6 +140,10 @@ def parse() -> argparse.Namespace:
     p.add_argument("--compaction", nargs="+", default=[], metavar="L:F", type=_compaction,
                    help="also time the batches >= 4096 with lockstep_iters L and "
                         "straggler_chunk F (e.g. 40:0.125), at the first precision")
+    p.add_argument("--solver", nargs="+", default=[], metavar="K=V,...", type=_solver,
+                   help="also time the batches >= 4096 with these ADMM settings in every "
+                        "gait's configuration (e.g. 'rho_scale=(3,0.2,2),relax=1.4'), at the "
+                        "first precision; fields: " + ", ".join(SOLVER_FIELDS))
     p.add_argument("--closed-loop", type=int, default=0, metavar="R",
                    help="also time single solves of the expert's own replans: R replans in "
                         "closed loop in MJX per gait, replans 40..R-1 timed at batch 1 with "
@@ -202,6 +240,8 @@ def main() -> None:
                 rows.append({"device": dev, "gait": name, "batch": b, "warm": warm, "start": start,
                              "matmul_precision": prec, "lockstep_iters": cfg.lockstep_iters,
                              "straggler_chunk": cfg.straggler_chunk,
+                             **({"solver": {k: over[k] for k in over if k in SOLVER_FIELDS}}
+                                if any(k in SOLVER_FIELDS for k in over) else {}),
                              "solves_per_s": round(b / t, 1),
                              "latency_ms": round(1e3 * t, 3),
                              "iters_mean": round(float(it.mean()), 2),
@@ -211,7 +251,7 @@ def main() -> None:
                              **({} if gpu else {"cpu_runtime": cpu_runtime.current()})})
                 print(f"{name:>6} {start:>8} {b:>6} {b / t:>10,.0f} "
                       f"{1e3 * t:>10.2f} {it.mean():>6.1f} {it.max():>4} {compile_s:>9.1f}  "
-                      f"{prec} {_variant(cfg, b)}", flush=True)
+                      f"{prec} {_variant(cfg, b)} {_solver_key(rows[-1])}", flush=True)
                 if not args.no_write:
                     write_results("bench_centroidal", rows, complete=False, keys=KEY)
 
@@ -223,6 +263,8 @@ def main() -> None:
                     bench_gait(name, prec, large, lockstep_iters=0)
                 for lock, chunk in (args.compaction if i == 0 else []):
                     bench_gait(name, prec, large, lockstep_iters=lock, straggler_chunk=chunk)
+                for over in (args.solver if i == 0 else []):
+                    bench_gait(name, prec, large, **over)
     if args.closed_loop > 40:
         for name in args.gaits:
             rows += closed_loop_latency(name, args.closed_loop, max(args.repeats, 10))
@@ -326,11 +368,12 @@ def plot(path) -> None:
 
     def key(r):  # one line per device and setting; batches under compaction's minimum
         #         join the line of their run's setting
-        g, _, _, prec, _, _, rt, start = KEY(r)
-        return (r["device"], g, start, prec, *_compaction_fields(r), rt)
+        g, _, _, prec, _, _, rt, start, solver = KEY(r)
+        return (r["device"], g, start, prec, *_compaction_fields(r), rt, solver)
 
-    def how(lock, chunk, runtime):
-        rt = "" if runtime == "thunk" else f", {runtime} CPU runtime"
+    def how(lock, chunk, runtime, solver):
+        rt = ("" if runtime == "thunk" else f", {runtime} CPU runtime") + \
+            (f", {solver}" if solver else "")
         if not lock:
             return ", plain vmap" + rt
         return ("" if (lock, chunk) == base else f", lockstep {lock} / {chunk:g}") + rt
