@@ -106,12 +106,16 @@ def test_objective_matches_slsqp_in_float64(name):
     assert viol_admm <= max(viol_ref, 1e-8), (viol_admm, viol_ref)
 
 
-@pytest.mark.parametrize("name,speed,ratio", [("jump", 0.3, 0.55), ("trot", 0.5, 1.0)])
-def test_warm_start_on_steady_replans(name, speed, ratio):
+@pytest.mark.parametrize("name,speed,ratio,most", [("jump", 0.3, 0.6, 17.0),
+                                                    ("trot", 0.5, 1.0, None)])
+def test_warm_start_on_steady_replans(name, speed, ratio, most):
     """The shifted warm start alone against cold start on the same steady replans. The
     issue's half on a steady trot is reached by the periodic start beside it (see
     test_periodic_start_halves_the_iterations_of_a_steady_trot), not by this alone:
-    measured 0.45 on jump and 0.89 on trot (13.8 against 15.5 iterations), whose cold
+    measured 0.56 on jump (15.8 against 28.2 iterations with its rho_scale (3, 0.2, 2)
+    and relaxation 1.4; 0.45, 25.7 against 57.3, with the (1, 0.5, 1) before 2026-12-24:
+    both starts got faster, the cold one more, so the jump's warm iterations are bounded
+    too) and 0.89 on trot (13.8 against 15.5 iterations), whose cold
     start (reference + gravity forces, with residual balancing) is already close and
     whose ADMM tail is linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
     ratio, measured). Asserted at what is reached, so that a regression shows (before
@@ -127,6 +131,7 @@ def test_warm_start_on_steady_replans(name, speed, ratio):
     n_warm = np.mean([int(s.iters) for s in warm[4:]])
     n_cold = np.mean([int(s.iters) for s in cold[4:]])
     assert n_warm <= ratio * n_cold, (n_warm, n_cold)
+    assert most is None or n_warm <= most, n_warm
     for s_w, s_c in zip(warm[4:], cold[4:]):  # the same plan either way, to the accuracy
         # the stopping rule gives: CoM paths within 1 cm, costs within 1% + 0.5 (the
         # optimal cost of a steady trot is only about 3-8). Warm-started jump solutions
@@ -260,15 +265,17 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_over_relaxation_cuts_iterations_to_the_same_plan():
-    """CentroidalConfig.relax (off by default): on a jump replan from a perturbed state
-    (the benchmark's noise), 1.8 needs fewer iterations than plain ADMM (measured 37 ->
-    30 on 32 states), feasible, to the same plan within the stopping rule's accuracy."""
+    """CentroidalConfig.relax (the jump's default 1.4, see ocp._RELAX): on a jump replan
+    from a perturbed state (the benchmark's noise), it needs fewer iterations than plain
+    ADMM with the same penalties, feasible, to the same plan within the stopping rule's
+    accuracy."""
     gait, cfg = get_gait("jump"), ocp.default_config("jump")
+    assert cfg.relax == 1.4
     probs, sols = scenarios.follow_plans(gait, cfg, [0.3, 0.0, 0.0], 4, _solver(cfg))
     noise = np.random.default_rng(1).normal(size=9) * np.repeat([0.005, 0.05, 0.005], 3)
     p = probs[-1].replace(x0=probs[-1].x0 + jnp.asarray(noise, probs[-1].x0.dtype))
-    out = {rx: _solver(replace(cfg, relax=rx))(p, sols[-2]) for rx in (1.0, 1.8)}
-    plain, relaxed = out[1.0], out[1.8]
+    out = {rx: _solver(replace(cfg, relax=rx))(p, sols[-2]) for rx in (1.0, cfg.relax)}
+    plain, relaxed = out[1.0], out[cfg.relax]
     assert bool(plain.converged) and bool(relaxed.converged)
     assert int(relaxed.iters) < int(plain.iters), (int(relaxed.iters), int(plain.iters))
     r = dynamics.residual(relaxed.x, relaxed.f, p.contact, p.feet, p.dt)
