@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from experiments.results_io import device_name, write_results
 
 
@@ -77,6 +79,21 @@ def test_centroidal_key_joins_rows_that_ran_the_same_program(tmp_path):
     gpu = dict(device="NVIDIA H100", gait="jump", batch=4096, warm=True, lockstep_iters=32)
     assert KEY(gpu | {"matmul_precision": "highest"}) != KEY(gpu)
     assert KEY(gpu | {"straggler_chunk": 0.125}) != KEY(gpu)
+    assert KEY(gpu | {"solver": {"relax": 1.0, "rho_scale": [1.0, 0.5, 1.0]}}) != KEY(gpu)
+
+
+def test_centroidal_solver_variants_are_checked():
+    """bench_centroidal --solver: ADMM fields only, values the configuration accepts."""
+    import argparse
+
+    from experiments.bench_centroidal import _solver
+
+    assert _solver("rho_scale=(1,0.5,1),relax=1.0") == {"rho_scale": (1.0, 0.5, 1.0),
+                                                         "relax": 1.0}
+    for bad, why in [("mu=0.5", "unknown solver setting"), ("relax=2.5", "over-relaxation"),
+                     ("relax=", "invalid syntax"), ("1.4", "K=V")]:
+        with pytest.raises(argparse.ArgumentTypeError, match=why):
+            _solver(bad)
 
 
 def test_a_run_replaces_an_assembled_file_whole(tmp_path):
