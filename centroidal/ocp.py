@@ -141,7 +141,8 @@ _WEIGHTS = {
 # mean, 98.8% converged (89.6% at the worst phase), this 26.3, 100%, cold 47.9 / 99.9%
 # against 24.0 / 100%, median costs the same to 1%; the benchmark's state 37.1 -> 20.7
 # (max 41 -> 28). The jump expert's closed loop, 64 perturbed starts x 5 s
-# (mpc_robustness, factor 1, the same starts): 63 and 62 survive.
+# (mpc_robustness, factor 1, the same starts): 63 and 62 survive; 128 more starts: 123 and
+# 120 (four of 192 fewer with these settings: not told from chance, see README).
 _RHO_SCALE: dict[str, Vec3] = {}
 _RELAX = {"jump": 1.4}
 
