@@ -32,12 +32,27 @@ def parse() -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=None,
                    help="data-collection scale (multiple of the public sigmas); "
                         "default: CollectConfig's")
+    p.add_argument("--centroidal", default=None, metavar="K=V,...",
+                   help="ADMM settings for the expert's centroidal solver in place of the "
+                        "gait's defaults (as bench_centroidal --solver, e.g. "
+                        "'rho_scale=(1,0.5,1),relax=1.0'); rows carry them as `centroidal`")
+    p.add_argument("--start-batch", type=int, default=0,
+                   help="which batch of perturbed starts (Collector.run_batch's index): "
+                        "another index draws other starts")
     p.add_argument("--no-write", action="store_true")
     p.add_argument("--drop-other-devices", action="store_true",
                    help="keep no earlier rows (they predate a change of the expert); by "
                         "default rows of other devices, and this device's of other "
                         "(gait, n), stay")
-    return p.parse_args()
+    args = p.parse_args()
+    if args.centroidal is not None:
+        from experiments.bench_centroidal import _solver
+
+        try:
+            args.centroidal_over = _solver(args.centroidal)
+        except argparse.ArgumentTypeError as e:
+            p.error(f"--centroidal {e}")
+    return args
 
 
 def main() -> None:
@@ -47,6 +62,7 @@ def main() -> None:
 
     import numpy as np
 
+    from centroidal import mpc as MPC
     from experiments.results_io import RESULTS, device_name
     from learning.cli import merge_rows
     from learning.collect import CollectConfig, Collector
@@ -56,8 +72,11 @@ def main() -> None:
     print(f"{'gait':>6} {'factor':>6} {'scale':>6} {'n':>5} {'survive':>7} {'invalid':>7} "
           f"{'wall s':>7}")
     for gait in args.gaits:
+        over = getattr(args, "centroidal_over", None)
         cfg = CollectConfig(gait=gait, batch=args.n, episode_s=args.seconds,
-                            nominal_s=min(2.0, args.seconds - 0.5))
+                            nominal_s=min(2.0, args.seconds - 0.5),
+                            expert=(None if over is None else
+                                    MPC.ExpertConfig(gait=gait, centroidal=over)))
         if args.scale is not None:
             cfg = dataclasses.replace(cfg, scale=args.scale)
         col = Collector(cfg)
@@ -70,7 +89,7 @@ def main() -> None:
             continue
         for f in args.factors:
             t0 = time.perf_counter()
-            _, _, info = col.run_batch(0, factor=f)
+            _, _, info = col.run_batch(args.start_batch, factor=f)
             wall = time.perf_counter() - t0
             failed = info["failed"]  # (n, R) failed by the end of each period
             ok = 1.0 - failed[:, -1].mean()
@@ -84,7 +103,9 @@ def main() -> None:
                                                  else round(float(ok_valid), 4)),
                              median_failure_s=(float(np.median(t_fail[failed[:, -1]]))
                                                if failed[:, -1].any() else None),
-                             velocity=cfg.resolved().velocity, wall_s=round(wall, 2)))
+                             velocity=cfg.resolved().velocity, wall_s=round(wall, 2),
+                             **({} if over is None else {"centroidal": args.centroidal}),
+                             **({"start_batch": args.start_batch} if args.start_batch else {})))
             curves[(gait, f)] = 1.0 - failed.mean(0)
             print(f"{gait:>6} {f:>6.2f} {cfg.scale * f:>6.3f} {args.n:>5} {ok:>7.1%} "
                   f"{info['invalid_starts']:>7} {wall:>7.1f}", flush=True)
@@ -92,7 +113,8 @@ def main() -> None:
         return
     # this device's rows of other gaits, batch sizes or factors stay (a jump-only rerun
     # keeps trot's, a rerun of some factors the others)
-    path = merge_rows("mpc_robustness", rows, ("gait", "n", "factor"),
+    path = merge_rows("mpc_robustness", rows, ("gait", "n", "factor", "centroidal",
+                                               "start_batch"),
                       drop_others=args.drop_other_devices)
     print("wrote", path)
     plot(json.loads(path.read_text())["rows"], curves, RESULTS / "mpc_robustness.png")
