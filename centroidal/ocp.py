@@ -88,7 +88,7 @@ class CentroidalConfig:
     balance: float = 10.0  # residual balancing: rho x2 / x0.5 when one relative residual
     #                        exceeds the other this many times (0 disables it)
     relax: float = 1.0  # over-relaxation alpha of the state block (admm.py; 1: plain ADMM;
-    #                     the jump's is 1.4, see _RELAX: 1.8 cut perturbed jump solves
+    #                     the jump's is 1.4, see _SOLVER: 1.8 cut perturbed jump solves
     #                     37 -> 30 iterations but its closed loop fell, see README)
     # Under vmap (see admm.solve): the whole batch runs lockstep_iters iterations
     # together, then the problems still going are gathered, straggler_chunk of the batch
@@ -143,19 +143,15 @@ _WEIGHTS = {
 # (max 41 -> 28). The jump expert's closed loop, 64 perturbed starts x 5 s
 # (mpc_robustness, factor 1, the same starts): 63 and 62 survive; 128 more starts: 123 and
 # 120 (four of 192 fewer with these settings: not told from chance, see README).
-_RHO_SCALE: dict[str, Vec3] = {}
-_RELAX = {"jump": 1.4}
+# ADMM settings per gait where they differ from CentroidalConfig's
+_SOLVER: dict[str, dict] = {"jump": {"relax": 1.4}}
 
 
 def default_config(gait: str, **overrides) -> CentroidalConfig:
     """The gait's centroidal configuration, with fields overridden (validated)."""
     get_gait(gait)  # clear error for an unknown gait
     base = CentroidalConfig(weights=_WEIGHTS[gait])
-    if gait in _RHO_SCALE:
-        base = replace(base, rho_scale=_RHO_SCALE[gait])
-    if gait in _RELAX:
-        base = replace(base, relax=_RELAX[gait])
-    cfg = replace(base, **overrides)
+    cfg = replace(base, **(_SOLVER.get(gait, {}) | overrides))
     cfg.validate()
     return cfg
 

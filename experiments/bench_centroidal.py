@@ -55,16 +55,23 @@ def KEY(r: dict) -> tuple:
             _start(r), _solver_key(r))
 
 
+def solver_text(over: dict) -> str:
+    """ADMM overrides as "K=V,..." ("" for none), the same whether a tuple value came from
+    solver_settings or as a list from a JSON file."""
+    return ",".join(f"{k}={list(v) if isinstance(v, (list, tuple)) else v}"
+                    for k, v in sorted(over.items()))
+
+
 def _solver_key(r: dict) -> str:
     """A row's ADMM overrides of the gait's default configuration ("" for none)."""
-    return ",".join(f"{k}={v}" for k, v in sorted(r.get("solver", {}).items()))
+    return solver_text(r.get("solver", {}))
 
 
 # the CentroidalConfig fields --solver may set (the solver's, not the problem's)
 SOLVER_FIELDS = ("rho", "rho_scale", "relax", "balance", "inner_iters", "max_iters")
 
 
-def _solver(text: str) -> dict:
+def solver_settings(text: str) -> dict:
     """"K=V,K=V" -> {K: V}: overrides of the ADMM settings in SOLVER_FIELDS, checked by
     building the trot configuration with them."""
     import ast
@@ -140,7 +147,7 @@ def parse() -> argparse.Namespace:
     p.add_argument("--compaction", nargs="+", default=[], metavar="L:F", type=_compaction,
                    help="also time the batches >= 4096 with lockstep_iters L and "
                         "straggler_chunk F (e.g. 40:0.125), at the first precision")
-    p.add_argument("--solver", nargs="+", default=[], metavar="K=V,...", type=_solver,
+    p.add_argument("--solver", nargs="+", default=[], metavar="K=V,...", type=solver_settings,
                    help="also time the batches >= 4096 with these ADMM settings in every "
                         "gait's configuration (e.g. 'rho_scale=(3,0.2,2),relax=1.4'), at the "
                         "first precision; fields: " + ", ".join(SOLVER_FIELDS))
@@ -203,6 +210,7 @@ def main() -> None:
         """Times gait name at the batches bs; appends a row to rows and writes the file
         after each (a run cut short keeps what it measured)."""
         cfg = ocp.default_config(name, **over)
+        solver = {k: v for k, v in over.items() if k in SOLVER_FIELDS}
         p_ss, prev_ss, old_ss, old_contact = steady_state(name)
         starts = ["shifted"] + (["periodic"] if args.periodic else []) + \
             (["cold"] if args.cold else [])
@@ -240,8 +248,7 @@ def main() -> None:
                 rows.append({"device": dev, "gait": name, "batch": b, "warm": warm, "start": start,
                              "matmul_precision": prec, "lockstep_iters": cfg.lockstep_iters,
                              "straggler_chunk": cfg.straggler_chunk,
-                             **({"solver": {k: over[k] for k in over if k in SOLVER_FIELDS}}
-                                if any(k in SOLVER_FIELDS for k in over) else {}),
+                             **({"solver": solver} if solver else {}),
                              "solves_per_s": round(b / t, 1),
                              "latency_ms": round(1e3 * t, 3),
                              "iters_mean": round(float(it.mean()), 2),

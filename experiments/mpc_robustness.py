@@ -32,7 +32,9 @@ def parse() -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=None,
                    help="data-collection scale (multiple of the public sigmas); "
                         "default: CollectConfig's")
-    p.add_argument("--centroidal", default=None, metavar="K=V,...",
+    from experiments.bench_centroidal import solver_settings
+
+    p.add_argument("--centroidal", default={}, metavar="K=V,...", type=solver_settings,
                    help="ADMM settings for the expert's centroidal solver in place of the "
                         "gait's defaults (as bench_centroidal --solver, e.g. "
                         "'rho_scale=(1,0.5,1),relax=1.0'); rows carry them as `centroidal`")
@@ -44,15 +46,7 @@ def parse() -> argparse.Namespace:
                    help="keep no earlier rows (they predate a change of the expert); by "
                         "default rows of other devices, and this device's of other "
                         "(gait, n), stay")
-    args = p.parse_args()
-    if args.centroidal is not None:
-        from experiments.bench_centroidal import _solver
-
-        try:
-            args.centroidal_over = _solver(args.centroidal)
-        except argparse.ArgumentTypeError as e:
-            p.error(f"--centroidal {e}")
-    return args
+    return p.parse_args()
 
 
 def main() -> None:
@@ -63,6 +57,7 @@ def main() -> None:
     import numpy as np
 
     from centroidal import mpc as MPC
+    from experiments.bench_centroidal import solver_text
     from experiments.results_io import RESULTS, device_name
     from learning.cli import merge_rows
     from learning.collect import CollectConfig, Collector
@@ -71,12 +66,11 @@ def main() -> None:
     rows, curves = [], {}
     print(f"{'gait':>6} {'factor':>6} {'scale':>6} {'n':>5} {'survive':>7} {'invalid':>7} "
           f"{'wall s':>7}")
+    solver = solver_text(args.centroidal)
     for gait in args.gaits:
-        over = getattr(args, "centroidal_over", None)
         cfg = CollectConfig(gait=gait, batch=args.n, episode_s=args.seconds,
                             nominal_s=min(2.0, args.seconds - 0.5),
-                            expert=(None if over is None else
-                                    MPC.ExpertConfig(gait=gait, centroidal=over)))
+                            expert=MPC.ExpertConfig(gait=gait, centroidal=args.centroidal))
         if args.scale is not None:
             cfg = dataclasses.replace(cfg, scale=args.scale)
         col = Collector(cfg)
@@ -104,7 +98,7 @@ def main() -> None:
                              median_failure_s=(float(np.median(t_fail[failed[:, -1]]))
                                                if failed[:, -1].any() else None),
                              velocity=cfg.resolved().velocity, wall_s=round(wall, 2),
-                             **({} if over is None else {"centroidal": args.centroidal}),
+                             **({"centroidal": solver} if solver else {}),
                              **({"start_batch": args.start_batch} if args.start_batch else {})))
             curves[(gait, f)] = 1.0 - failed.mean(0)
             print(f"{gait:>6} {f:>6.2f} {cfg.scale * f:>6.3f} {args.n:>5} {ok:>7.1%} "

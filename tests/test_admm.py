@@ -265,7 +265,7 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_over_relaxation_cuts_iterations_to_the_same_plan():
-    """CentroidalConfig.relax (the jump's default 1.4, see ocp._RELAX): on a jump replan
+    """CentroidalConfig.relax (the jump's default 1.4, see ocp._SOLVER): on a jump replan
     from a perturbed state (the benchmark's noise), it needs fewer iterations than plain
     ADMM with the same penalties, feasible, to the same plan within the stopping rule's
     accuracy."""

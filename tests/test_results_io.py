@@ -86,14 +86,18 @@ def test_centroidal_solver_variants_are_checked():
     """bench_centroidal --solver: ADMM fields only, values the configuration accepts."""
     import argparse
 
-    from experiments.bench_centroidal import _solver
+    from experiments.bench_centroidal import KEY, solver_settings
 
-    assert _solver("rho_scale=(1,0.5,1),relax=1.0") == {"rho_scale": (1.0, 0.5, 1.0),
+    assert solver_settings("rho_scale=(1,0.5,1),relax=1.0") == {"rho_scale": (1.0, 0.5, 1.0),
                                                          "relax": 1.0}
     for bad, why in [("mu=0.5", "unknown solver setting"), ("relax=2.5", "over-relaxation"),
                      ("relax=", "invalid syntax"), ("1.4", "K=V")]:
         with pytest.raises(argparse.ArgumentTypeError, match=why):
-            _solver(bad)
+            solver_settings(bad)
+    # a row read back from JSON (a list) keys as the fresh one (a tuple): a rerun replaces it
+    row = dict(device="NVIDIA H100", gait="jump", batch=4096, warm=True)
+    assert KEY(row | {"solver": {"rho_scale": [1.0, 0.5, 1.0]}}) == \
+        KEY(row | {"solver": {"rho_scale": (1.0, 0.5, 1.0)}})
 
 
 def test_a_run_replaces_an_assembled_file_whole(tmp_path):
