@@ -74,6 +74,23 @@ HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
                    "phase_encoding")
 # learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
 LR_SCHEDULES = ("constant", "cosine")
+# --recipe: the training options of a reproduction, each overridden by its own flag.
+# paper: the paper's training (the flags' defaults). tuned: the options beyond the paper
+# that reached issue 6's 95% with the estimator at paper scale (README, "Reproduction"):
+# policy input noise (trot's 0.1, the others' 1.0), a cosine learning rate for the jump,
+# the bound's velocity floor and the trot's orientation floor, a 200 ms pooled measurement
+# history with the rollouts' starts oversampled, precise batch-norm statistics, and for
+# the trot four seeds of the PD policy and the estimator, the pair chosen by validation
+RECIPES = {
+    "paper": dict(input_noise=["0.0"], vector_floor=["0.0"], orientation_floor=["0.0"],
+                  n_hist=10, hist_pool=1, start_oversample=1, lr_schedule=["constant"],
+                  precise_bn=False, seeds=None, seed_networks=None),
+    "tuned": dict(input_noise=["1.0", "trot=0.1"], vector_floor=["0.0", "bound=0.25"],
+                  orientation_floor=["0.0", "trot=0.25"], n_hist=20, hist_pool=10,
+                  start_oversample=4, lr_schedule=["constant", "jump=cosine"],
+                  precise_bn=True, seeds=["1", "trot=4"],
+                  seed_networks=["policy_pd", "estimator"]),
+}
 
 
 def per_gait(items, flag: str, convert, default) -> dict:
@@ -180,6 +197,11 @@ QUICK = Scale(samples={"trot": 9_000, "jump": 9_000, "bound": 9_000}, collect_ba
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="2-core CPU sizes (make demo)")
+    p.add_argument("--recipe", default="paper", choices=sorted(RECIPES),
+                   help="the training options' defaults: paper (the paper's training) or "
+                        "tuned (beyond the paper: the options that reached 95%% with the "
+                        "estimator on every gait, RECIPES in this file); a flag given "
+                        "explicitly wins over its recipe's value")
     p.add_argument("--gaits", nargs="+", default=None,
                    help="default: trot jump bound (paper), trot (--quick)")
     p.add_argument("--stages", nargs="+", default=None,
@@ -232,29 +254,29 @@ def parse(argv=None) -> argparse.Namespace:
                         "the same --epochs")
     p.add_argument("--episodes", type=int, default=None,
                    help="override the evaluation episodes per controller")
-    p.add_argument("--input-noise", nargs="+", default=["0.0"], metavar="[GAIT=]X",
+    p.add_argument("--input-noise", nargs="+", default=None, metavar="[GAIT=]X",
                    help="Gaussian noise on the policies' normalized inputs while training, in "
                         "data stds (learning.cli train --input-noise; not in the paper, whose "
                         "training is 0): robustness to the estimator's errors; X for every gait, "
                         "GAIT=X for one. A work directory holds the value it was trained "
                         "with: use another --work for another")
-    p.add_argument("--vector-floor", nargs="+", default=["0.0"], metavar="[GAIT=]F",
+    p.add_argument("--vector-floor", nargs="+", default=None, metavar="[GAIT=]F",
                    help="the policies' state input: inside the base linear and angular "
                         "velocity no input std below F x the vector's largest (learning.cli "
                         "train --vector-floor; not in the paper: 0); F for every gait, "
                         "GAIT=F for one")
-    p.add_argument("--orientation-floor", nargs="+", default=["0.0"], metavar="[GAIT=]F",
+    p.add_argument("--orientation-floor", nargs="+", default=None, metavar="[GAIT=]F",
                    help="the policies' state input: inside the yaw-free orientation "
                         "quaternion's x, y, z no input std below F x the largest "
                         "(learning.cli train --orientation-floor; not in the paper: 0); F "
                         "for every gait, GAIT=F for one")
-    p.add_argument("--n-hist", type=int, default=10,
+    p.add_argument("--n-hist", type=int, default=None,
                    help="measurement blocks in the estimator's and the end-to-end network's "
                         "history input (the paper: 10)")
-    p.add_argument("--hist-pool", type=int, default=1,
+    p.add_argument("--hist-pool", type=int, default=None,
                    help="1 ms steps averaged into each block (the paper: 1, i.e. the last "
                         "10 ms; 10 with --n-hist 20: 200 ms, learning.networks)")
-    p.add_argument("--start-oversample", type=int, default=1,
+    p.add_argument("--start-oversample", type=int, default=None,
                    help="the estimator's and the end-to-end network's training repeats the "
                         "first --start-window-ms of every rollout this many times per epoch "
                         "(learning.cli train --start-oversample; 1: not, as the paper)")
@@ -266,12 +288,12 @@ def parse(argv=None) -> argparse.Namespace:
                         "its sine and cosine, continuous where it wraps)")
     p.add_argument("--policy-phase-encoding", default="linear", choices=["linear", "circle"],
                    help="the same for the three policies (linear: as the paper)")
-    p.add_argument("--lr-schedule", nargs="+", default=["constant"],
+    p.add_argument("--lr-schedule", nargs="+", default=None,
                    metavar="[GAIT=]{constant,cosine}",
                    help="every network's learning rate over its epochs (learning.cli train "
                         "--lr-schedule; constant: as the paper states none); one for every "
                         "gait, GAIT=NAME for one")
-    p.add_argument("--precise-bn", action="store_true",
+    p.add_argument("--precise-bn", action=argparse.BooleanOptionalAction, default=None,
                    help="every network also keeps batch-norm statistics over its whole "
                         "training split, used from then on (learning.cli train --precise-bn; "
                         "not in the paper)")
@@ -283,6 +305,9 @@ def parse(argv=None) -> argparse.Namespace:
                         "more time, and with --quick, where compiles cost more than the "
                         "rollouts; off on a CPU at paper scale")
     a = p.parse_args(argv)
+    for key, value in RECIPES[a.recipe].items():  # the recipe fills what was not given
+        if getattr(a, key) is None:
+            setattr(a, key, value)
     if a.stages is None:
         a.stages = [st for st in STAGES if not (a.quick and st == "dagger")] + ["figures",
                                                                                 "report"]

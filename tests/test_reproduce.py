@@ -541,3 +541,31 @@ def test_seeds_train_each_network_per_seed_and_the_later_stages_use_the_chosen(
     assert "| trot | policy_pd | estimator | 4 | 50% / 62% / 100% | seed 1, estimator " \
            "seed 0 | 100% | - |" in lines
     assert "Seed selection" in (res / "REPORT.md").read_text()
+
+
+def test_tuned_recipe_is_the_measured_flags_and_an_explicit_flag_wins():
+    """--recipe tuned gives each gait the same training as the explicit flags of the runs
+    that reached the 95% (README); a flag given beside it replaces its recipe's value, and
+    --recipe paper (the default) is the paper's training."""
+    flags = ["--input-noise", "1.0", "trot=0.1", "--lr-schedule", "constant", "jump=cosine",
+             "--vector-floor", "0.0", "bound=0.25", "--orientation-floor", "trot=0.25",
+             "--n-hist", "20", "--hist-pool", "10", "--start-oversample", "4", "--precise-bn",
+             "--seeds", "1", "trot=4", "--seed-networks", "policy_pd", "estimator"]
+    tuned = reproduce.Run(reproduce.parse(["--recipe", "tuned"]))
+    explicit = reproduce.Run(reproduce.parse(flags))
+    paper = reproduce.Run(reproduce.parse([]))
+    for g in ("trot", "jump", "bound"):
+        assert tuned.training(g) == explicit.training(g)
+        assert paper.training(g) == dict(
+            input_noise=0.0, vector_floor=0.0, orientation_floor=0.0, n_hist=10, hist_pool=1,
+            start_oversample=1, start_window_ms=300, phase_encoding="linear",
+            lr_schedule="constant", precise_bn=False, policy_phase_encoding="linear",
+            seeds=1, seed_networks=[])
+    assert tuned.seeds("trot") == (0, 1, 2, 3) and tuned.seeds("jump") == (0,)
+    assert tuned.training("trot")["seed_networks"] == ["policy_pd", "estimator"]
+    mixed = reproduce.Run(reproduce.parse(["--recipe", "tuned", "--no-precise-bn",
+                                           "--input-noise", "0.5", "--n-hist", "10"]))
+    assert not mixed.precise_bn and mixed.noise("policy", "trot") == 0.5
+    assert mixed.n_hist == 10 and mixed.hist_pool == 10  # the rest stays the recipe's
+    with pytest.raises(SystemExit):
+        reproduce.parse(["--recipe", "fast"])
