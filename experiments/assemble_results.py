@@ -42,9 +42,14 @@ TABLES = {  # name: (key fields, the file names a source may hold it under)
 # train and trot's and jump's evaluate and push on an H100, the rest on the 2-core CPU),
 # measured on the quiet 2-core CPU. Earlier: --eval gpu_paper gpu_bound_floor --push gpu_bound_floor
 # --timing cpu_matrix gpu_bound_floor (networks trained separately, partly lost)
-DEFAULTS = {"eval_success": ["h100_pipeline"],
-            "push_recovery": ["h100_pipeline"],
-            "timing": ["h100_paper"]}
+# h200_tuned_trot (2026-12-24): trot alone with --recipe tuned's trot (four seeds of the PD
+# policy and the estimator, the pair chosen by validation on other starts), collected,
+# trained, selected and evaluated on an H200, push and timing on the quiet 2-core CPU: its
+# rows replace h100_pipeline's trot rows (jump and bound stay h100_pipeline's until they
+# are rerun with the recipe)
+DEFAULTS = {"eval_success": ["h100_pipeline", "h200_tuned_trot"],
+            "push_recovery": ["h100_pipeline", "h200_tuned_trot"],
+            "timing": ["h100_paper", "h200_tuned_trot"]}
 
 
 def _load(path: Path) -> dict:
