@@ -124,15 +124,22 @@ def plot(rows, curves, path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     styles = ("-", "--", "-.", ":", (0, (1, 3)), (0, (5, 5)))
     rows = [r for r in rows if "factor" in r]
-    runs = sorted({(r.get("device", "?"), r["n"]) for r in rows})
+    def run_of(r):  # rows of other solver settings or other starts are runs of their own
+        return (r.get("device", "?"), r["n"], r.get("centroidal") or "",
+                int(r.get("start_batch") or 0))
+
+    runs = sorted({run_of(r) for r in rows})
     for j, gait in enumerate(sorted({r["gait"] for r in rows})):
-        for i, (dev, n) in enumerate(runs):  # one line per gait, device and batch
-            rs = sorted((r for r in rows if r["gait"] == gait and r.get("device", "?") == dev
-                         and r["n"] == n), key=lambda r: r["factor"])
+        for i, run in enumerate(runs):  # one line per gait, device, batch, settings, starts
+            rs = sorted((r for r in rows if r["gait"] == gait and run_of(r) == run),
+                        key=lambda r: r["factor"])
             if rs:
-                a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs], "o",
-                       ls=styles[i % len(styles)], color=f"C{j}",
-                       label=f"{gait} ({dev}, n {n})" if len(runs) > 1 else gait)
+                dev, n, solver, starts = run
+                extra = (f", ADMM {solver}" if solver else "") + \
+                    (f", starts {starts}" if starts else "")
+                a.plot([r["factor"] for r in rs], [r["success_rate"] for r in rs],
+                       "os^vD*"[i % 6], ls=styles[i % len(styles)], color=f"C{j}",
+                       label=f"{gait} ({dev}, n {n}{extra})" if len(runs) > 1 else gait)
         fs = sorted(f for g, f in curves if g == gait)
         for i, f in enumerate(fs):
             c = curves[(gait, f)]
@@ -147,8 +154,9 @@ def plot(rows, curves, path) -> None:
           ylabel="survival rate", ylim=(0, 1.02), title="survival vs perturbation scale")
     b.set(xlabel="time since the perturbed start [s]", ylabel="surviving fraction",
           ylim=(0, 1.02), title="survival over time")
-    a.legend()
-    b.legend(fontsize=7)
+    a.legend(fontsize=6)
+    if curves:
+        b.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print("wrote", path)
