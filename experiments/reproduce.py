@@ -75,16 +75,19 @@ HISTORY_OPTIONS = ("n_hist", "hist_pool", "start_oversample", "start_window_ms",
 # learning.train.LR_SCHEDULES (not imported here: it pulls in jax and optax at start-up)
 LR_SCHEDULES = ("constant", "cosine")
 # --recipe: the training options of a reproduction, each overridden by its own flag.
-# paper: the paper's training (the flags' defaults). tuned: the options beyond the paper
-# that reached issue 6's 95% with the estimator at paper scale (README, "Reproduction"):
-# policy input noise (trot's 0.1, the others' 1.0), a cosine learning rate for the jump,
-# the bound's velocity floor and the trot's orientation floor, a 200 ms pooled measurement
-# history with the rollouts' starts oversampled, precise batch-norm statistics, and for
-# the trot four seeds of the PD policy and the estimator, the pair chosen by validation
+# paper: the paper's training (the flags' defaults; --seeds and --seed-networks: one seed).
+# tuned: the options beyond the paper with which each gait's PD policy + estimator reached
+# issue 6's 95% at paper scale (README, "Reproduction"): policy input noise (trot's 0.1,
+# the others' 1.0), a cosine learning rate for the jump, the bound's velocity floor and
+# the trot's orientation floor, a 200 ms pooled measurement history with the rollouts'
+# starts oversampled, precise batch-norm statistics, and for the trot four seeds of the
+# PD policy and the estimator, the pair chosen by validation. Measured so: trot exactly
+# (h200_tuned_trot), jump in four of four seeds (h200_seed_spread), bound but for precise
+# batch norm (h100_pipeline); not yet the three gaits together in one run
 RECIPES = {
     "paper": dict(input_noise=["0.0"], vector_floor=["0.0"], orientation_floor=["0.0"],
                   n_hist=10, hist_pool=1, start_oversample=1, lr_schedule=["constant"],
-                  precise_bn=False, seeds=None, seed_networks=None),
+                  precise_bn=False),
     "tuned": dict(input_noise=["1.0", "trot=0.1"], vector_floor=["0.0", "bound=0.25"],
                   orientation_floor=["0.0", "trot=0.25"], n_hist=20, hist_pool=10,
                   start_oversample=4, lr_schedule=["constant", "jump=cosine"],
@@ -199,9 +202,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="2-core CPU sizes (make demo)")
     p.add_argument("--recipe", default="paper", choices=sorted(RECIPES),
                    help="the training options' defaults: paper (the paper's training) or "
-                        "tuned (beyond the paper: the options that reached 95%% with the "
-                        "estimator on every gait, RECIPES in this file); a flag given "
-                        "explicitly wins over its recipe's value")
+                        "tuned (beyond the paper: the options with which each gait's PD "
+                        "policy + estimator reached 95%% in its own runs, RECIPES in this "
+                        "file); a flag given explicitly wins over its recipe's value")
     p.add_argument("--gaits", nargs="+", default=None,
                    help="default: trot jump bound (paper), trot (--quick)")
     p.add_argument("--stages", nargs="+", default=None,
