@@ -45,11 +45,17 @@ TABLES = {  # name: (key fields, the file names a source may hold it under)
 # h200_tuned_trot (2026-12-24): trot alone with --recipe tuned's trot (four seeds of the PD
 # policy and the estimator, the pair chosen by validation on other starts), collected,
 # trained, selected and evaluated on an H200, push and timing on the quiet 2-core CPU: its
-# rows replace h100_pipeline's trot rows (jump and bound stay h100_pipeline's until they
-# are rerun with the recipe)
-DEFAULTS = {"eval_success": ["h100_pipeline", "h200_tuned_trot"],
-            "push_recovery": ["h100_pipeline", "h200_tuned_trot"],
-            "timing": ["h100_paper", "h200_tuned_trot"]}
+# rows replaced h100_pipeline's trot rows. cpu_tuned_trot_redraw (2026-12-24): the same
+# trot networks evaluated again on the 2-core CPU with invalid starts redrawn (100 valid
+# episodes, where h200_tuned_trot's 100 draws held 98): its success rows replace
+# h200_tuned_trot's. h200_tuned_jump_bound (2026-12-24): jump and bound with --recipe
+# tuned, collected, trained, evaluated and pushed on an H200, timing on the quiet 2-core
+# CPU: its rows replace h100_pipeline's jump and bound rows, so every default row now
+# comes from a --recipe tuned run (the older sources stay named for --eval, --push, --timing)
+DEFAULTS = {"eval_success": ["h100_pipeline", "h200_tuned_trot", "cpu_tuned_trot_redraw",
+                             "h200_tuned_jump_bound"],
+            "push_recovery": ["h100_pipeline", "h200_tuned_trot", "h200_tuned_jump_bound"],
+            "timing": ["h100_paper", "h200_tuned_trot", "h200_tuned_jump_bound"]}
 
 
 def _load(path: Path) -> dict:

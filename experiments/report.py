@@ -31,6 +31,19 @@ PAPER_POLICY_MS, PAPER_NMPC_MS = 0.5, 35.0
 TARGET_C_US = 50.0  # issue 6: policy compute time per action on one CPU core
 
 
+def _redrawn_note(ev: list[dict]) -> str:
+    """The invalid draws (a foot in the floor) replaced by further ones, per gait, or
+    the invalid starts left out by an evaluation without redraw."""
+    red = {r["gait"]: r["n_redrawn"] for r in ev if r.get("n_redrawn")}
+    out = {r["gait"]: r["n_invalid"] for r in ev if r.get("n_invalid")}
+    parts = []
+    if red:
+        parts.append("; invalid draws (a foot more than 2 mm in the floor) replaced by "
+                     "further draws: " + ", ".join(f"{g} {n}" for g, n in red.items()))
+    if out:
+        parts.append("; invalid starts left out: " + ", ".join(f"{g} {n}" for g, n in out.items()))
+    return "".join(parts)
+
 def _rows(results: Path, name: str) -> list[dict]:
     p = results / f"{name}.json"
     if not p.exists():
@@ -140,7 +153,8 @@ def write(results, work, gaits=GAITS, quick: bool = False) -> Path:
     out += ["## Success rates (closed loop, perturbed starts)", "",
             f"Stable: at least {STABLE:.0%} of the episodes succeed; fails: below "
             f"{FAILING:.0%}. Episodes of {ev[0]['seconds'] if ev else '?'} s from "
-            "contact-consistent perturbed starts (the collection's scales).", "", table, ""]
+            "contact-consistent perturbed starts (the collection's scales)"
+            + _redrawn_note(ev) + ".", "", table, ""]
     out += selection_section(_rows(results, "seed_selection"), ev, gaits)
     vel = [r for r in ev if r.get("velocity_error") is not None]
     if vel:

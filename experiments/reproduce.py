@@ -81,9 +81,9 @@ LR_SCHEDULES = ("constant", "cosine")
 # the others' 1.0), a cosine learning rate for the jump, the bound's velocity floor and
 # the trot's orientation floor, a 200 ms pooled measurement history with the rollouts'
 # starts oversampled, precise batch-norm statistics, and for the trot four seeds of the
-# PD policy and the estimator, the pair chosen by validation. Measured so: trot exactly
-# (h200_tuned_trot), jump in four of four seeds (h200_seed_spread), bound but for precise
-# batch norm (h100_pipeline); not yet the three gaits together in one run
+# PD policy and the estimator, the pair chosen by validation. Measured with this flag on
+# an H200: trot alone (h200_tuned_trot), jump and bound together (h200_tuned_jump_bound);
+# the three gaits in one run not yet
 RECIPES = {
     "paper": dict(input_noise=["0.0"], vector_floor=["0.0"], orientation_floor=["0.0"],
                   n_hist=10, hist_pool=1, start_oversample=1, lr_schedule=["constant"],
@@ -1349,12 +1349,17 @@ def run_jobs(jobs: list, procs: int, poll_s: float = 5.0, report_s: float = 60.0
 def record_phase(run: Run, phase: str, gaits, stages, seconds: float, procs: int,
                  complete: bool, dev: str) -> None:
     """Append a phase's wall clock to WORK/phases.json (atomically; every run's phases,
-    an interrupted one's too, as the time it took)."""
+    an interrupted one's too, as the time it took). A complete phase replaces an earlier
+    complete one of the same name and gaits (a --redo: its stages' results replaced
+    those of the earlier run, so the pipeline's total counts the later one alone)."""
     path = run.work / "phases.json"
     try:
         rows = json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         rows = []
+    if complete:
+        rows = [r for r in rows if not (r.get("complete", True) and r["phase"] == phase
+                                        and r["gaits"] == list(gaits))]
     rows.append(dict(phase=phase, gaits=list(gaits), stages=list(stages),
                      seconds=round(seconds, 1), procs=procs, complete=complete, device=dev,
                      ended=time.strftime("%Y-%m-%dT%H:%M:%S")))

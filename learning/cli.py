@@ -264,7 +264,8 @@ def cmd_evaluate(a) -> None:
 
     try:
         cfg = EvalConfig(gait=a.gait, episodes=a.episodes, seconds=a.seconds, scale=a.scale,
-                         seed=a.seed, start_torque=a.start_torque).resolved()
+                         seed=a.seed, start_torque=a.start_torque,
+                         redraw=not a.no_redraw).resolved()
     except ValueError as e:
         _fail(str(e))
     commit = meta()["git_commit"]  # the code this run imports (HEAD may move while it runs)
@@ -419,6 +420,9 @@ def parser() -> argparse.ArgumentParser:
                    help="torques before each start, felt by the first accelerometer reading: "
                         "the nominal trajectory's, or zero (a limp robot: near free fall, "
                         "as for datasets collected before start torques)")
+    e.add_argument("--no-redraw", action="store_true",
+                   help="run invalid starts (a foot in the floor) and leave them out, instead "
+                        "of replacing them by further draws (N valid episodes)")
     e.add_argument("--points", default=None,
                    help=".npz cache of the nominal start points (written if missing)")
     e.add_argument("--no-expert", action="store_true",

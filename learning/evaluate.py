@@ -7,7 +7,10 @@ the heading (world velocity rotated by the base yaw).
     starts: episode i starts at nominal point i mod P (Collector.nominal), perturbed by
       eq. 6-7 (learning.perturb at the collection scales x scale, key fold_in(seed, i));
       the episode clock starts at the point's t, so the gait phase continues. A start
-      with a foot more than 2 mm in the floor is invalid (as in collection) and left out.
+      with a foot more than 2 mm in the floor is invalid (as in collection): with
+      EvalConfig.redraw (default) it is replaced by the next draw (keys N, N+1, ...,
+      each on point draw mod P), so all N episodes start valid and the first N draws
+      are the same starts as without; without redraw it runs and is left out.
     success: no SoloEnv.failure (height outside [0.15, 1] m, tilt > 30 deg, body
       contact) at any 1 ms step of the episode.
     v_forward: mean of v_fwd over the second half; velocity_error |v_forward - v_cmd|
@@ -51,6 +54,8 @@ class EvalConfig:
     # (SoloEnv.reset): "nominal", the nominal trajectory's at the start point, or "zero"
     # (a limp robot: near free fall, as every start before start torques were recorded)
     start_torque: str = "nominal"
+    # replace invalid starts by further draws (N valid episodes), else leave them out
+    redraw: bool = True
 
     def resolved(self) -> EvalConfig:
         get_gait(self.gait)  # a clear error for an unknown gait
@@ -103,25 +108,46 @@ def _perturb_fn(kin: K.Kinematics, scales: P.PerturbScales):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None)))
 
 
+MAX_DRAW_ROUNDS = 16  # redraw: at most this many rounds of N draws before giving up
+
+
 def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     """Episode starts (numpy): key (N, 2), q (N, 19), v (N, 18), t0 (N,), valid (N,),
     yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push),
     point (N,) the index of the nominal point each episode starts from, tau0 (N, 12)
-    the torques before the start (cfg.start_torque: the point's nominal ones, or zero)."""
+    the torques before the start (cfg.start_torque: the point's nominal ones, or zero),
+    draw (N,) the draw each start is (its key fold_in(seed, draw)), and n_redrawn, the
+    invalid draws replaced (cfg.redraw; else 0, and valid marks the invalid ones)."""
     cfg = cfg.resolved()
     n = cfg.episodes
-    ids = np.arange(n)
-    p = ids % len(points["t"])
-    tau0 = collect.start_torques(points, p, cfg.start_torque)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(ids)
     fn = _perturb_fn(kinematics(env), collect.CollectConfig(gait=cfg.gait).perturb_scales())
-    k, q, v, ok = jax.device_get(fn(
-        keys, *(jnp.asarray(points[f][p], jnp.float32) for f in ("q", "v", "contact")),
-        jnp.float32(cfg.scale)))
-    yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(q[:, 3:7])))
-    return dict(key=np.asarray(k), q=q, v=v, t0=np.asarray(points["t"][p], np.float32),
-                valid=np.asarray(ok), yaw0=yaw0, wrench=np.zeros((n, 6), np.float32),
-                t_push=np.full(n, np.inf, np.float32), point=p, tau0=tau0)
+    parts, have, rounds = [], 0, 0
+    while have < n:  # rounds of n draws: one compiled shape
+        if rounds == MAX_DRAW_ROUNDS:
+            raise ValueError(
+                f"only {have} of {rounds * n} perturbed {cfg.gait} starts are valid (no foot "
+                f"more than 2 mm in the floor) at scale {cfg.scale}; lower EvalConfig.scale "
+                "or set redraw=False to run the invalid ones and leave them out")
+        ids = np.arange(rounds * n, (rounds + 1) * n)
+        p = ids % len(points["t"])
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(ids)
+        k, q, v, ok = jax.device_get(fn(
+            keys, *(jnp.asarray(points[f][p], jnp.float32) for f in ("q", "v", "contact")),
+            jnp.float32(cfg.scale)))
+        ok = np.asarray(ok, bool)
+        keep = np.ones(n, bool) if not cfg.redraw else ok & (np.cumsum(ok) <= n - have)
+        parts.append(dict(draw=ids[keep], key=np.asarray(k)[keep], q=np.asarray(q)[keep],
+                          v=np.asarray(v)[keep], valid=ok[keep]))
+        have += int(keep.sum())
+        rounds += 1
+    s = {f: np.concatenate([d[f] for d in parts]) for f in parts[0]}
+    p = s["draw"] % len(points["t"])
+    yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(s["q"][:, 3:7])))
+    last = int(s["draw"][-1]) + 1
+    return dict(s, t0=np.asarray(points["t"][p], np.float32), yaw0=yaw0,
+                wrench=np.zeros((n, 6), np.float32), t_push=np.full(n, np.inf, np.float32),
+                point=p, tau0=collect.start_torques(points, p, cfg.start_torque),
+                n_redrawn=last - n if cfg.redraw else 0)
 
 
 def _device_args(starts: dict, mesh):
@@ -213,14 +239,15 @@ def _mean(x, mask) -> float | None:
     return float(np.mean(x[mask])) if mask.any() else None
 
 
-def summarize(m: dict, valid, expert: dict | None = None) -> dict:
+def summarize(m: dict, valid, expert: dict | None = None, n_redrawn: int = 0) -> dict:
     """Aggregate episode_metrics over the valid starts (means over successes; None
-    where no episode qualifies). fall_time_s: the falls' times from their starts, as
+    where no episode qualifies); n_redrawn: the invalid draws replaced before these
+    starts (perturbed_starts). fall_time_s: the falls' times from their starts, as
     quartiles [25%, 50%, 75%] (None without a fall): falls in the first second point at
     the start, late ones at a drift."""
     valid = np.asarray(valid, bool)
     ok = m["success"] & valid
-    out = dict(n=int(valid.sum()), n_invalid=int((~valid).sum()),
+    out = dict(n=int(valid.sum()), n_invalid=int((~valid).sum()), n_redrawn=int(n_redrawn),
                success_rate=float(ok.sum() / max(valid.sum(), 1)),
                velocity_error=_mean(m["velocity_error"], ok),
                v_forward=_mean(m["v_forward"], ok), height=_mean(m["height"], ok))
@@ -241,7 +268,8 @@ def episode_rows(metrics: dict, starts: dict) -> list[dict]:
     rows = []
     for i in np.flatnonzero(np.asarray(starts["valid"], bool)):
         fall = float(metrics["fall_time"][i])
-        rows.append(dict(episode=int(i), point=int(starts["point"][i]),
+        draw = {"draw": int(starts["draw"][i])} if "draw" in starts else {}
+        rows.append(dict(episode=int(i), **draw, point=int(starts["point"][i]),
                          success=bool(metrics["success"][i]),
                          fall_time_s=None if np.isnan(fall) else round(fall, 3),
                          v_forward=round(float(metrics["v_forward"][i]), 4),
@@ -280,7 +308,8 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
         log = out["logs"]["expert"] = run_expert(expert, starts, cfg.seconds, cfg.command,
                                                  cfg.log_every, mesh)
         metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
-        out["expert"] = summarize(metrics["expert"], starts["valid"])
+        out["expert"] = summarize(metrics["expert"], starts["valid"], None,
+                                  starts["n_redrawn"])
         progress(f"[eval] expert: {out['expert']}")
     if mixed and controllers:
         progress(f"[eval] {', '.join(controllers)} as one batch: {len(controllers)} x "
@@ -296,7 +325,8 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
             log, out["records"][name] = log
         out["logs"][name] = log
         metrics[name] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
-        out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"))
+        out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"),
+                              starts["n_redrawn"])
         progress(f"[eval] {name}: {out[name]}")
     out["metrics"] = metrics
     return out

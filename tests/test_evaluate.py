@@ -422,3 +422,33 @@ def _dev():
     from experiments.results_io import device_name
 
     return device_name()
+
+
+def test_invalid_starts_are_redrawn(env, monkeypatch):
+    """With redraw (the default) every one of the N episodes starts valid: an invalid
+    draw (a foot more than 2 mm in the floor) is replaced by the next one, the valid
+    draws kept in order are the same starts as without redraw, and the count of the
+    replaced draws is kept. Too few valid draws is an error. The point: the robot 8 mm
+    above the floor in flight (no foot held), so perturbations push feet into it."""
+    q = np.asarray(env.q0, np.float32).copy()
+    q[2] += 0.008
+    points = dict(t=np.zeros(1, np.float32), q=q[None], v=np.zeros((1, 18), np.float32),
+                  contact=np.zeros((1, 4), np.float32), tau=np.zeros((1, 12), np.float32))
+    cfg = E.EvalConfig(episodes=8, seconds=0.05, scale=1.0, seed=5)
+    old = E.perturbed_starts(env, points, E.EvalConfig(**{**cfg.__dict__, "redraw": False}))
+    assert (~old["valid"]).any() and old["n_redrawn"] == 0  # the scale makes invalid draws
+    new = E.perturbed_starts(env, points, cfg)
+    assert new["valid"].all() and len(new["q"]) == 8
+    kept = np.flatnonzero(old["valid"])
+    np.testing.assert_array_equal(new["draw"][:len(kept)], kept)
+    np.testing.assert_array_equal(new["q"][:len(kept)], old["q"][kept])
+    assert new["n_redrawn"] == new["draw"][-1] + 1 - 8 >= (~old["valid"]).sum()
+    assert all(len(a) == 8 for k, a in new.items() if k != "n_redrawn")
+    np.testing.assert_array_equal(new["point"], new["draw"] % len(points["t"]))
+    s = E.summarize(dict(success=np.ones(8, bool), velocity_error=np.zeros(8),
+                         v_forward=np.zeros(8), height=np.zeros(8),
+                         fall_time=np.full(8, np.nan)), new["valid"], None, new["n_redrawn"])
+    assert (s["n"], s["n_invalid"], s["n_redrawn"]) == (8, 0, new["n_redrawn"])
+    monkeypatch.setattr(E, "MAX_DRAW_ROUNDS", 1)  # one round of 8 draws holds too few
+    with pytest.raises(ValueError, match="lower EvalConfig.scale"):
+        E.perturbed_starts(env, points, cfg)

@@ -422,6 +422,24 @@ def test_gait_procs_runs_stages_side_by_side_and_counts_each_phase_once(tmp_path
     assert made == []
 
 
+def test_a_redone_phase_replaces_its_earlier_wall_clock(tmp_path):
+    """phases.json: an interrupted phase and its resumption both count; a complete phase
+    run again (--redo) replaces the earlier complete one of the same name and gaits."""
+    from types import SimpleNamespace
+
+    run = SimpleNamespace(work=tmp_path)
+    rec = functools.partial(reproduce.record_phase, run, stages=["timing"], procs=2, dev="cpu")
+    rec("collect", ["trot"], seconds=10.0, complete=False)
+    rec("collect", ["trot"], seconds=20.0, complete=True)
+    rec("timing", ["trot", "bound"], seconds=200.0, complete=True)
+    rec("timing", ["trot"], seconds=50.0, complete=True)  # other gaits: another phase
+    rec("timing", ["trot", "bound"], seconds=155.0, complete=True)
+    got = [(r["phase"], r["gaits"], r["seconds"])
+           for r in json.loads((tmp_path / "phases.json").read_text())]
+    assert got == [("collect", ["trot"], 10.0), ("collect", ["trot"], 20.0),
+                   ("timing", ["trot"], 50.0), ("timing", ["trot", "bound"], 155.0)]
+
+
 def _val_row(network, seed, rate, est=None):
     return dict(gait="trot", network=network, seed=seed, estimator_seed=est, success_rate=rate)
 
