@@ -63,7 +63,7 @@ def main(argv=None) -> list[dict]:
     t0 = time.perf_counter()
     points = E.nominal_points(env, a.gait)
     starts = E.perturbed_starts(env, points, cfg)
-    print(f"{a.gait}: {a.episodes} starts ({starts['n_redrawn']} invalid draws redrawn), "
+    print(f"{a.gait}: {a.episodes} starts ({E.n_redrawn(starts)} invalid draws redrawn), "
           f"nominal points in {time.perf_counter() - t0:.0f} s", flush=True)
     rows, failed = [], {}
     for over in a.settings:
@@ -74,7 +74,7 @@ def main(argv=None) -> list[dict]:
         log = E.run_expert(expert, starts, cfg.seconds, cfg.command, cfg.log_every)
         wall = time.perf_counter() - t0
         m = E.episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
-        s = E.summarize(m, starts["valid"], None, starts["n_redrawn"])
+        s = E.summarize(m, starts["valid"], None, E.n_redrawn(starts))
         failed[name] = set(np.flatnonzero(~m["success"]).tolist())
         rows.append(dict(gait=a.gait, centroidal=solver_text(over), device=dev,
                          episodes=a.episodes, seconds=a.seconds, seed=a.seed, **s,

@@ -116,8 +116,9 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     yaw0 (N,) heading at the start, wrench (N, 6) zero, t_push (N,) inf (no push),
     point (N,) the index of the nominal point each episode starts from, tau0 (N, 12)
     the torques before the start (cfg.start_torque: the point's nominal ones, or zero),
-    draw (N,) the draw each start is (its key fold_in(seed, draw)), and n_redrawn, the
-    invalid draws replaced (cfg.redraw; else 0, and valid marks the invalid ones)."""
+    draw (N,) the draw each start is (its key fold_in(seed, draw)); with cfg.redraw every
+    start is valid (n_redrawn: the invalid draws replaced), else valid marks the invalid
+    ones. Every entry is an (N, ...) array."""
     cfg = cfg.resolved()
     n = cfg.episodes
     fn = _perturb_fn(kinematics(env), collect.CollectConfig(gait=cfg.gait).perturb_scales())
@@ -143,11 +144,18 @@ def perturbed_starts(env: SoloEnv, points: dict, cfg: EvalConfig) -> dict:
     s = {f: np.concatenate([d[f] for d in parts]) for f in parts[0]}
     p = s["draw"] % len(points["t"])
     yaw0 = np.asarray(jax.vmap(quat_yaw)(jnp.asarray(s["q"][:, 3:7])))
-    last = int(s["draw"][-1]) + 1
     return dict(s, t0=np.asarray(points["t"][p], np.float32), yaw0=yaw0,
                 wrench=np.zeros((n, 6), np.float32), t_push=np.full(n, np.inf, np.float32),
-                point=p, tau0=collect.start_torques(points, p, cfg.start_torque),
-                n_redrawn=last - n if cfg.redraw else 0)
+                point=p, tau0=collect.start_torques(points, p, cfg.start_torque))
+
+
+def n_redrawn(starts: dict) -> int:
+    """The invalid draws perturbed_starts replaced before these starts (0 without redraw,
+    or for starts made elsewhere without a draw index): the draws up to the last one
+    kept, less the starts."""
+    if "draw" not in starts:
+        return 0
+    return int(starts["draw"][-1]) + 1 - len(starts["draw"])
 
 
 def _device_args(starts: dict, mesh):
@@ -309,7 +317,7 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
                                                  cfg.log_every, mesh)
         metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         out["expert"] = summarize(metrics["expert"], starts["valid"], None,
-                                  starts["n_redrawn"])
+                                  n_redrawn(starts))
         progress(f"[eval] expert: {out['expert']}")
     if mixed and controllers:
         progress(f"[eval] {', '.join(controllers)} as one batch: {len(controllers)} x "
@@ -326,12 +334,12 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
         out["logs"][name] = log
         metrics[name] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"),
-                              starts["n_redrawn"])
+                              n_redrawn(starts))
         progress(f"[eval] {name}: {out[name]}")
     out["metrics"] = metrics
     return out
 
 
 __all__ = ["EvalConfig", "episode_metrics", "episode_rows", "evaluate", "expert_for",
-           "expert_rollout", "mixed_by_default", "nominal_points", "perturbed_starts",
+           "expert_rollout", "mixed_by_default", "n_redrawn", "nominal_points", "perturbed_starts",
            "run_controller", "run_expert", "run_mixed", "summarize"]

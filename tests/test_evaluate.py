@@ -436,19 +436,20 @@ def test_invalid_starts_are_redrawn(env, monkeypatch):
                   contact=np.zeros((1, 4), np.float32), tau=np.zeros((1, 12), np.float32))
     cfg = E.EvalConfig(episodes=8, seconds=0.05, scale=1.0, seed=5)
     old = E.perturbed_starts(env, points, E.EvalConfig(**{**cfg.__dict__, "redraw": False}))
-    assert (~old["valid"]).any() and old["n_redrawn"] == 0  # the scale makes invalid draws
+    assert (~old["valid"]).any() and E.n_redrawn(old) == 0  # the scale makes invalid draws
     new = E.perturbed_starts(env, points, cfg)
     assert new["valid"].all() and len(new["q"]) == 8
     kept = np.flatnonzero(old["valid"])
     np.testing.assert_array_equal(new["draw"][:len(kept)], kept)
     np.testing.assert_array_equal(new["q"][:len(kept)], old["q"][kept])
-    assert new["n_redrawn"] == new["draw"][-1] + 1 - 8 >= (~old["valid"]).sum()
-    assert all(len(a) == 8 for k, a in new.items() if k != "n_redrawn")
+    assert E.n_redrawn(new) == new["draw"][-1] + 1 - 8 >= (~old["valid"]).sum()
+    assert all(len(a) == 8 for a in new.values())  # per start, as push_starts tiles them
+    assert len(PU.push_starts(new, PU.PushConfig(episodes=2))["q"]) == 2 * 8
     np.testing.assert_array_equal(new["point"], new["draw"] % len(points["t"]))
     s = E.summarize(dict(success=np.ones(8, bool), velocity_error=np.zeros(8),
                          v_forward=np.zeros(8), height=np.zeros(8),
-                         fall_time=np.full(8, np.nan)), new["valid"], None, new["n_redrawn"])
-    assert (s["n"], s["n_invalid"], s["n_redrawn"]) == (8, 0, new["n_redrawn"])
+                         fall_time=np.full(8, np.nan)), new["valid"], None, E.n_redrawn(new))
+    assert (s["n"], s["n_invalid"], s["n_redrawn"]) == (8, 0, E.n_redrawn(new)) != (8, 0, 0)
     monkeypatch.setattr(E, "MAX_DRAW_ROUNDS", 1)  # one round of 8 draws holds too few
     with pytest.raises(ValueError, match="lower EvalConfig.scale"):
         E.perturbed_starts(env, points, cfg)
