@@ -44,6 +44,7 @@ def _redrawn_note(ev: list[dict]) -> str:
         parts.append("; invalid starts left out: " + ", ".join(f"{g} {n}" for g, n in out.items()))
     return "".join(parts)
 
+
 def _rows(results: Path, name: str) -> list[dict]:
     p = results / f"{name}.json"
     if not p.exists():

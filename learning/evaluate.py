@@ -310,14 +310,14 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
         progress(f"[eval] nominal {cfg.gait} trajectory (start points)")
         points = nominal_points(env, cfg.gait, mesh)
     starts = perturbed_starts(env, points, cfg)
+    redrawn = n_redrawn(starts)
     out, metrics = dict(starts=starts, expert=None, logs={}, records={}), {}
     if expert is not None:
         progress(f"[eval] expert: {cfg.episodes} episodes x {cfg.seconds} s")
         log = out["logs"]["expert"] = run_expert(expert, starts, cfg.seconds, cfg.command,
                                                  cfg.log_every, mesh)
         metrics["expert"] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
-        out["expert"] = summarize(metrics["expert"], starts["valid"], None,
-                                  n_redrawn(starts))
+        out["expert"] = summarize(metrics["expert"], starts["valid"], None, redrawn)
         progress(f"[eval] expert: {out['expert']}")
     if mixed and controllers:
         progress(f"[eval] {', '.join(controllers)} as one batch: {len(controllers)} x "
@@ -333,8 +333,7 @@ def evaluate(env: SoloEnv, controllers: dict[str, Controller], cfg: EvalConfig,
             log, out["records"][name] = log
         out["logs"][name] = log
         metrics[name] = episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
-        out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"),
-                              n_redrawn(starts))
+        out[name] = summarize(metrics[name], starts["valid"], metrics.get("expert"), redrawn)
         progress(f"[eval] {name}: {out[name]}")
     out["metrics"] = metrics
     return out
