@@ -1201,7 +1201,7 @@ def run_stage(run: Run, stage: str, clock: CompileClock, dev: str, phase: str = 
     for g in run.gaits:
         if g not in todo:
             log(f"{g}: {stage} already done ({run.marker(g, stage)})")
-    shared = tuple(todo) if stage == "train" and run.group_gaits and len(todo) > 1 else ()
+    shared = tuple(todo) if stage == "train" and run.group_gaits else ()  # one gait: its five
     shared_compile = 0.0
     if shared:
         c0 = clock.seconds

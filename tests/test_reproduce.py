@@ -326,6 +326,28 @@ def test_group_gaits_trains_every_gait_together_and_counts_the_time_once(tmp_pat
     assert tr[0]["compile_s"] == tr[1]["compile_s"] > 0
 
 
+def test_group_gaits_with_one_gait_trains_its_five_networks_as_one_step(tmp_path):
+    """--group-gaits with a single gait: its five networks as one jitted step too
+    (learning.train_group.train_all), not one group after another."""
+    from test_train import synthetic
+
+    from learning import store, train
+
+    work = tmp_path / "w"
+    w = store.ShardWriter(work / "trot" / "data", {"gait": "trot"}, {})
+    w.write(0, synthetic(k=8, t=40, seed=0), 0)
+    w.finish()
+    (work / "trot" / "collect.json").write_text(json.dumps(dict(seconds=2.0)))
+    reproduce.main(["--quick", "--gaits", "trot", "--group-gaits", "--epochs", "1", "--work",
+                    str(work), "--results", str(tmp_path / "r"), "--stages", "collect",
+                    "train"])
+    m = json.loads((work / "trot" / "train.json").read_text())
+    assert m["shared_with"] == ["trot"]
+    assert len({round(n["seconds"], 1) for n in m["networks"].values()}) == 1
+    for name, _, _ in reproduce.NETWORKS:
+        assert train.read_run(work / "trot" / "nets" / name).step == 1
+
+
 def test_compile_clock_counts_a_new_program_and_not_a_cached_call():
     import jax
     import jax.numpy as jnp
