@@ -93,7 +93,8 @@ def _phase_row(p: dict) -> str:
     in processes (reproduce --gait-procs), or the training in the parent process."""
     what = ", ".join(p["stages"])
     if p["stages"] != ["train"]:
-        what += f" side by side ({p['procs']} processes at a time on the accelerator)"
+        where = "the CPU" if str(p["device"]).startswith("cpu") else "the accelerator"
+        what += f" side by side ({p['procs']} processes at a time on {where})"
     what += ", wall clock" + ("" if p.get("complete", True) else ", interrupted")
     return f"| {', '.join(p['gaits'])} | {what} | {p['device']} | {p['seconds']:.0f} |"
 

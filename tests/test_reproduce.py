@@ -43,6 +43,14 @@ def test_report_rates_do_not_round_across_a_threshold():
     assert report.pct(1.0) == "100%" and report.pct(0.0) == "0%"
 
 
+def test_report_phase_row_names_where_the_processes_ran():
+    row = dict(gaits=["jump", "bound"], stages=["timing"], procs=2, seconds=155.0)
+    assert "2 processes at a time on the CPU" in report._phase_row(
+        row | dict(device="cpu (2 cores)"))
+    assert "2 processes at a time on the accelerator" in report._phase_row(
+        row | dict(device="NVIDIA H200"))
+
+
 def test_input_noise_reaches_the_policies_only_and_a_work_dir_keeps_its_own(tmp_path):
     run = reproduce.Run(reproduce.parse(["--quick", "--input-noise", "0.6"]))
     assert [run.noise(net, "trot") for _, net, _ in reproduce.NETWORKS] == \
