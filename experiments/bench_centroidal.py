@@ -270,8 +270,8 @@ def main() -> None:
                     bench_gait(name, prec, large, lockstep_iters=0)
                 for lock, chunk in (args.compaction if i == 0 else []):
                     bench_gait(name, prec, large, lockstep_iters=lock, straggler_chunk=chunk)
-                for over in (args.solver if i == 0 else []):
-                    bench_gait(name, prec, large, **over)
+                for over in (args.solver if i == 0 else []):  # every batch: the ADMM's
+                    bench_gait(name, prec, batches, **over)  # iterations matter at 1 too
     if args.closed_loop > 40:
         for name in args.gaits:
             rows += closed_loop_latency(name, args.closed_loop, max(args.repeats, 10))
