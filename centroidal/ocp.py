@@ -88,8 +88,9 @@ class CentroidalConfig:
     balance: float = 10.0  # residual balancing: rho x2 / x0.5 when one relative residual
     #                        exceeds the other this many times (0 disables it)
     relax: float = 1.0  # over-relaxation alpha of the state block (admm.py; 1: plain ADMM;
-    #                     the jump's is 1.4, see _SOLVER: 1.8 cut perturbed jump solves
-    #                     37 -> 30 iterations but its closed loop fell, see README)
+    #                     1.4 cut the jump's iterations 21 -> 17 but cost its expert 8 of
+    #                     100 episodes, 1.8 37 -> 30 with the old rho_scale and it fell,
+    #                     see _SOLVER and README)
     # Under vmap (see admm.solve): the whole batch runs lockstep_iters iterations
     # together, then the problems still going are gathered, straggler_chunk of the batch
     # at a time, and finished alone (batching.plain: 0 or >= max_iters, plain vmap).
@@ -133,18 +134,18 @@ _WEIGHTS = {
 }
 
 
-# Jump: the common rho_scale (3, 0.2, 2) with over-relaxation 1.4. Before (2026-12-24)
-# it had (1, 0.5, 1) without relaxation (with (3, 0.2, 2) alone, 16% of perturbed
-# in-flight problems were unconverged after 300 iterations). Measured 2026-12-24 on
-# follow_plans replans at 30 phases of the jump, warm-started, 48 states each (iterations
-# do not depend on the machine): perturbations 4x the benchmark's, old 44.9 iterations
-# mean, 98.8% converged (89.6% at the worst phase), this 26.3, 100%, cold 47.9 / 99.9%
-# against 24.0 / 100%, median costs the same to 1%; the benchmark's state 37.1 -> 20.7
-# (max 41 -> 28). The jump expert's closed loop, 64 perturbed starts x 5 s
-# (mpc_robustness, factor 1, the same starts): 63 and 62 survive; 128 more starts: 123 and
-# 120 (four of 192 fewer with these settings: not told from chance, see README).
+# Jump: since 2026-12-24 the common settings, rho_scale (3, 0.2, 2) without
+# over-relaxation. Before, (1, 0.5, 1) without relaxation (with (3, 0.2, 2) then, 16% of
+# perturbed in-flight problems were unconverged after 300 iterations; not so now), then
+# for a day (3, 0.2, 2) with relax 1.4. Measured 2026-12-24: the jump expert from the
+# evaluation's 100 perturbed starts x 10 s (experiments.expert_eval, 2-core CPU) survives
+# in 100 with these settings, 92 with relax 1.4, 99 with the old (1, 0.5, 1); over 5 s
+# from 256 other starts (mpc_robustness --start-batch 2) 251, 252 and 250. The price:
+# warm-started batch 4096 on one H100 68,282 solves/s in 21.1 iterations (max 32) against
+# 78,312 in 17.6 (27) with relax 1.4 (bench_centroidal, one run), the single solve on the
+# 2-core CPU 21 iterations against 17. See README, "Centroidal ADMM".
 # ADMM settings per gait where they differ from CentroidalConfig's
-_SOLVER: dict[str, dict] = {"jump": {"relax": 1.4}}
+_SOLVER: dict[str, dict] = {}
 
 
 def default_config(gait: str, **overrides) -> CentroidalConfig:

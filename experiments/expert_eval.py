@@ -8,8 +8,9 @@ nominal points from the default expert, eq. 6-7 perturbations at the collection 
 seed 12345, invalid draws redrawn), so each setting's expert meets the same N starts and
 a difference in success is the setting's, not the draw's. Each setting (`default`: the
 gait's own; else K=V overrides as bench_centroidal --solver) runs every episode for
---seconds from a cold first replan, as in the evaluation. Rows {gait, centroidal, n,
-success_rate, fall_time_s, failed_episodes, ...} go to experiments/results/expert_eval.json
+--seconds from a cold first replan, as in the evaluation. Rows {gait, centroidal (the
+overrides), solver (the settings they resolve to), n, success_rate, fall_time_s,
+failed_episodes, ...} go to experiments/results/expert_eval.json
 (a rerun replaces its own (gait, centroidal, episodes, seconds, seed) rows), and the table
 printed at the end says which starts fail under one setting and not the other.
 """
@@ -27,6 +28,17 @@ def _setting(text: str) -> dict:
     from experiments.bench_centroidal import solver_settings
 
     return {} if text == "default" else solver_settings(text)
+
+
+def resolved_solver(gait: str, over: dict) -> dict:
+    """The ADMM settings a run used, every field bench_centroidal --solver may set: a row of
+    `default` says which they were when it ran (the gaits' defaults change)."""
+    from centroidal import ocp
+    from experiments.bench_centroidal import SOLVER_FIELDS
+
+    cfg = ocp.default_config(gait, **over)
+    return {k: (list(v) if isinstance(v := getattr(cfg, k), tuple) else v)
+            for k in SOLVER_FIELDS}
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -76,7 +88,8 @@ def main(argv=None) -> list[dict]:
         m = E.episode_metrics(log, starts["t0"], cfg.seconds, cfg.velocity)
         s = E.summarize(m, starts["valid"], None, E.n_redrawn(starts))
         failed[name] = set(np.flatnonzero(~m["success"]).tolist())
-        rows.append(dict(gait=a.gait, centroidal=solver_text(over), device=dev,
+        rows.append(dict(gait=a.gait, centroidal=solver_text(over),
+                         solver=resolved_solver(a.gait, over), device=dev,
                          episodes=a.episodes, seconds=a.seconds, seed=a.seed, **s,
                          failed_episodes=sorted(failed[name]), wall_s=round(wall, 1)))
         print(f"{a.gait} [{name}]: {s['success_rate']:.1%} of {s['n']}, falls (quartiles, "

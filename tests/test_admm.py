@@ -106,21 +106,21 @@ def test_objective_matches_slsqp_in_float64(name):
     assert viol_admm <= max(viol_ref, 1e-8), (viol_admm, viol_ref)
 
 
-@pytest.mark.parametrize("name,speed,ratio,most", [("jump", 0.3, 0.6, 17.0),
+@pytest.mark.parametrize("name,speed,ratio,most", [("jump", 0.3, 0.6, 19.0),
                                                     ("trot", 0.5, 1.0, None)])
 def test_warm_start_on_steady_replans(name, speed, ratio, most):
     """The shifted warm start alone against cold start on the same steady replans. The
     issue's half on a steady trot is reached by the periodic start beside it (see
     test_periodic_start_halves_the_iterations_of_a_steady_trot), not by this alone:
-    measured 0.56 on jump (15.8 against 28.2 iterations with its rho_scale (3, 0.2, 2)
-    and relaxation 1.4; 0.45, 25.7 against 57.3, with the (1, 0.5, 1) before 2026-12-24:
-    both starts got faster, the cold one more, so the jump's warm iterations are bounded
-    too) and 0.89 on trot (13.8 against 15.5 iterations), whose cold
-    start (reference + gravity forces, with residual balancing) is already close and
-    whose ADMM tail is linear (over-relaxation 1.3-1.8 and more inner force steps did not change the
-    ratio, measured). Asserted at what is reached, so that a regression shows (before
-    the warm start re-shared gravity where the contact set changed, a new tail
-    interval started at 1.5 m g: trot 1.0, jump 0.49)."""
+    measured 0.50 on jump (18.5 against 37.2 iterations with its rho_scale (3, 0.2, 2)
+    since 2026-12-24; 0.56, 15.8 against 28.2, with relaxation 1.4 beside it for a day;
+    0.45, 25.7 against 57.3, with the (1, 0.5, 1) before: the jump's warm iterations are
+    bounded too, at what its current settings reach) and 0.89 on trot (13.8 against 15.5
+    iterations), whose cold start (reference + gravity forces, with residual balancing)
+    is already close and whose ADMM tail is linear (over-relaxation 1.3-1.8 and more
+    inner force steps did not change the ratio, measured). Asserted at what is reached,
+    so that a regression shows (before the warm start re-shared gravity where the
+    contact set changed, a new tail interval started at 1.5 m g: trot 1.0, jump 0.49)."""
     # the public jump timing (stance 0.4) these numbers were measured on; at the tuned
     # stance 0.6 warm and cold costs differ by 1.04% (measured), just over the bound
     gait, cfg = get_gait(name, **({"stance": 0.4} if name == "jump" else {})), \
@@ -265,12 +265,12 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_over_relaxation_cuts_iterations_to_the_same_plan():
-    """CentroidalConfig.relax (the jump's default 1.4, see ocp._SOLVER): on a jump replan
-    from a perturbed state (the benchmark's noise), it needs fewer iterations than plain
-    ADMM with the same penalties, feasible, to the same plan within the stopping rule's
-    accuracy."""
-    gait, cfg = get_gait("jump"), ocp.default_config("jump")
-    assert cfg.relax == 1.4
+    """CentroidalConfig.relax 1.4 (the jump's default for a day, see ocp._SOLVER; now off
+    by default): on a jump replan from a perturbed state (the benchmark's noise), it needs
+    fewer iterations than plain ADMM with the same penalties, feasible, to the same plan
+    within the stopping rule's accuracy."""
+    gait, cfg = get_gait("jump"), ocp.default_config("jump", relax=1.4)
+    assert ocp.default_config("jump").relax == 1.0
     probs, sols = scenarios.follow_plans(gait, cfg, [0.3, 0.0, 0.0], 4, _solver(cfg))
     noise = np.random.default_rng(1).normal(size=9) * np.repeat([0.005, 0.05, 0.005], 3)
     p = probs[-1].replace(x0=probs[-1].x0 + jnp.asarray(noise, probs[-1].x0.dtype))

@@ -16,3 +16,9 @@ def test_settings_and_bad_input():
         expert_eval.main(["--gait", "hop", "--no-write"])
     with pytest.raises(SystemExit, match="seconds must be a multiple"):
         expert_eval.main(["--gait", "jump", "--seconds", "0.33", "--no-write"])
+
+
+def test_rows_name_the_settings_a_default_resolves_to():
+    d = expert_eval.resolved_solver("jump", {})
+    assert d["rho_scale"] == [3.0, 0.2, 2.0] and d["relax"] == 1.0 and d["max_iters"] == 100
+    assert expert_eval.resolved_solver("jump", {"relax": 1.4})["relax"] == 1.4
