@@ -148,7 +148,7 @@ def parse() -> argparse.Namespace:
                    help="also time the batches >= 4096 with lockstep_iters L and "
                         "straggler_chunk F (e.g. 40:0.125), at the first precision")
     p.add_argument("--solver", nargs="+", default=[], metavar="K=V,...", type=solver_settings,
-                   help="also time the batches >= 4096 with these ADMM settings in every "
+                   help="also time every batch given with these ADMM settings in every "
                         "gait's configuration (e.g. 'rho_scale=(3,0.2,2),relax=1.4'), at the "
                         "first precision; fields: " + ", ".join(SOLVER_FIELDS))
     p.add_argument("--closed-loop", type=int, default=0, metavar="R",
