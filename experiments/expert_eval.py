@@ -30,13 +30,12 @@ def _setting(text: str) -> dict:
     return {} if text == "default" else solver_settings(text)
 
 
-def resolved_solver(gait: str, over: dict) -> dict:
-    """The ADMM settings a run used, every field bench_centroidal --solver may set: a row of
-    `default` says which they were when it ran (the gaits' defaults change)."""
-    from centroidal import ocp
+def solver_fields(cfg) -> dict:
+    """The ADMM settings of a CentroidalConfig (an expert's, Expert.ccfg), every field
+    bench_centroidal --solver may set: a row of `default` says which they were when it
+    ran (the gaits' defaults change)."""
     from experiments.bench_centroidal import SOLVER_FIELDS
 
-    cfg = ocp.default_config(gait, **over)
     return {k: (list(v) if isinstance(v := getattr(cfg, k), tuple) else v)
             for k in SOLVER_FIELDS}
 
@@ -89,7 +88,7 @@ def main(argv=None) -> list[dict]:
         s = E.summarize(m, starts["valid"], None, E.n_redrawn(starts))
         failed[name] = set(np.flatnonzero(~m["success"]).tolist())
         rows.append(dict(gait=a.gait, centroidal=solver_text(over),
-                         solver=resolved_solver(a.gait, over), device=dev,
+                         solver=solver_fields(expert.ccfg), device=dev,
                          episodes=a.episodes, seconds=a.seconds, seed=a.seed, **s,
                          failed_episodes=sorted(failed[name]), wall_s=round(wall, 1)))
         print(f"{a.gait} [{name}]: {s['success_rate']:.1%} of {s['n']}, falls (quartiles, "

@@ -19,6 +19,8 @@ def test_settings_and_bad_input():
 
 
 def test_rows_name_the_settings_a_default_resolves_to():
-    d = expert_eval.resolved_solver("jump", {})
+    from centroidal import ocp
+
+    d = expert_eval.solver_fields(ocp.default_config("jump"))
     assert d["rho_scale"] == [3.0, 0.2, 2.0] and d["relax"] == 1.0 and d["max_iters"] == 100
-    assert expert_eval.resolved_solver("jump", {"relax": 1.4})["relax"] == 1.4
+    assert expert_eval.solver_fields(ocp.default_config("jump", relax=1.4))["relax"] == 1.4
